@@ -7,7 +7,7 @@ repeats). This module rebuilds that experiment from dfpipe's own code (the LOWES
 reports it against two references:
 
 - ``thesis``: configured to match the published tables — the "analytical" ω is itself the
-  5-sample LOWESS derivative of the motion's parametrisation (Euler angles through eq. 4.13
+  5-sample (robust) LOWESS derivative of the motion's parametrisation (Euler angles through eq. 4.13
   for motions 1–3, the integrated quaternion for 4–5), Table 4.2 at half the stated noise;
 - ``true``: the exact analytic ω. The thesis's five keep their configuration; dfpipe's own
   estimators (``so3``) stand beside them.
@@ -136,9 +136,10 @@ class BenchConfig:
     f_hz, fps, n_frames : motion frequency, sampling rate and length (30 Hz, 200 Hz, 1 s).
     spacing_mm : origin-to-marker distance along each body axis.
     window : LOWESS window (samples) of the thesis's five, and of the thesis reference.
-    robust_iters, min_points : passed to that LOWESS. Plain weighted fits (0) with every
-        sample fitted on its full window, the ends included (5), as the thesis describes;
-        Cleveland's robustness iterations are an option (see the docs page).
+    robust_iters, min_points : passed to that LOWESS: Cleveland's robust LOWESS with three
+        bisquare iterations (R's and statsmodels' default), every sample fitted on its
+        full window (the ends on asymmetric ones), a reweighted fit needing 4 samples of
+        nonzero weight (a cubic's minimum) and otherwise keeping its previous fit.
     noise_pct : per table, the half-width of the uniform noise cube, % of the spacing
         (stated in the thesis: 10 %; Table 4.2 is matched by 5 %).
     psi_offset : the constant added to ψ in motions 2–3 (printed π/2; the tables match 0).
@@ -149,8 +150,8 @@ class BenchConfig:
     n_frames: int = 200
     spacing_mm: float = 10.0
     window: int = 5
-    robust_iters: int = 0
-    min_points: int = 5
+    robust_iters: int = 3
+    min_points: int = 4
     noise_pct: Mapping[str, float] = field(
         default_factory=lambda: {"4.1": 0.0, "4.2": 5.0, "4.2-stated": 10.0}
     )
@@ -342,8 +343,8 @@ def dfpipe_estimators(r: np.ndarray, body: np.ndarray, dt: float, tuned: Mapping
 def axis_errors(w: np.ndarray, ref: np.ndarray) -> np.ndarray:
     """Per repeat and axis, 100 · RMS_t(ω̂ − ω) / RMS_t(ω): w (F, N, 3), ref (F, 3) → (N, 3).
 
-    Frames where either is NaN (a local fit the robustness weights left underdetermined)
-    are left out of both RMS.
+    Frames where either is NaN (none with the default settings; a sample the smoother
+    could not fit) are left out of both RMS.
     """
     ref = np.broadcast_to(ref[:, None, :], w.shape)
     ok = np.isfinite(w) & np.isfinite(ref)

@@ -22,7 +22,12 @@ w·u^m, so the whole series is computed with a handful of correlations:
 the correlations against). Samples that are NaN in the input stay NaN in the output (no
 invented values), as do samples with fewer than ``min_points`` valid samples in their
 window. Optional robustness iterations (Cleveland 1979): bisquare weights from the
-residuals with scale 6 × median |residual|.
+residuals with scale 6 × median |residual|; a sample whose reweighted window no longer
+determines a cubic keeps its previous fit.
+
+Long arrays are fitted in blocks of series (``_BLOCK`` samples × series at a time), which
+keeps every temporary of the fits in cache: on whole arrays of millions of samples the
+elementwise arithmetic waits on memory (2× slower for the benchmark's 500 repeats).
 
 Arrays: y is (F, ...) with time on axis 0; derivatives are per second (``dt`` in s).
 """
@@ -37,6 +42,8 @@ import scipy.fft
 __all__ = ["Smoothed", "lowess", "window_samples"]
 
 _DEG = 3
+_BLOCK = 32_768  # samples × series per block of lowess: the fits' temporaries stay in cache
+_DIRECT_MAX = 9  # kernels up to this length are applied as shifted sums, not by FFT
 
 
 @dataclass(frozen=True)
@@ -89,34 +96,45 @@ def _hankel(mom: np.ndarray) -> np.ndarray:
 
 
 def _solve(mom: np.ndarray, b: np.ndarray, h: np.ndarray | float, ok: np.ndarray) -> np.ndarray:
-    """β of the SPD systems A β = b where ok → (3, J) value, d/dk, d²/dk².
+    """β of the SPD systems A β = b where ok → (3, J...) value, d/dk, d²/dk².
 
-    mom : (7, J) moments, A[p, q] = mom[p + q] (a Hankel matrix); b : (4, J).
+    mom : (7, J...) moments, A[p, q] = mom[p + q] (a Hankel matrix); b : (4, J...); h :
+    scalar or broadcastable to (J...); ok : (J...). The arithmetic is elementwise, so J...
+    is any shape.
 
-    A batched Cholesky written out on (J,) arrays (the systems are tiny and many, where
-    LAPACK's per-matrix overhead dominates). A pivot that is not clearly positive means
-    too few distinct samples for a cubic: NaN, not a guess.
+    The 4×4 Cholesky factorisation and both substitutions written out term by term: the
+    systems are tiny and many (one per sample and series), where LAPACK's per-matrix
+    overhead dominates. A pivot that is not clearly positive means too few distinct
+    samples for a cubic: NaN, not a guess.
     """
-    m = _DEG + 1
-    J = b.shape[1]
-    Lf = np.zeros((m, m, J))
+    m0, m1, m2, m3, m4, m5, m6 = mom
+    b0, b1, b2, b3 = b
+    tiny = 1e-12 * (np.abs(m0) + 1e-300)
     good = ok.copy()
-    scale = np.abs(mom[0]) + 1e-300
-    with np.errstate(invalid="ignore", divide="ignore"):
-        for j in range(m):
-            d = mom[2 * j] - np.sum(Lf[j, :j] ** 2, axis=0)
-            good &= d > 1e-12 * scale
-            Lf[j, j] = np.sqrt(np.where(good, d, 1.0))
-            for i in range(j + 1, m):
-                Lf[i, j] = (mom[i + j] - np.sum(Lf[i, :j] * Lf[j, :j], axis=0)) / Lf[j, j]
-        z = np.zeros((m, J))
-        for i in range(m):
-            z[i] = (b[i] - np.sum(Lf[i, :i] * z[:i], axis=0)) / Lf[i, i]
-        beta = np.zeros((m, J))
-        for i in reversed(range(m)):
-            beta[i] = (z[i] - np.sum(Lf[i + 1 :, i] * beta[i + 1 :], axis=0)) / Lf[i, i]
-    hh = np.broadcast_to(h, (J,))
-    out = np.stack([beta[0], beta[1] / hh, 2.0 * beta[2] / hh**2])
+
+    def pivot(d: np.ndarray) -> np.ndarray:
+        nonlocal good
+        good &= d > tiny
+        return np.sqrt(np.where(good, d, 1.0))
+
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        l00 = pivot(m0)
+        l10, l20, l30 = m1 / l00, m2 / l00, m3 / l00
+        l11 = pivot(m2 - l10 * l10)
+        l21 = (m3 - l20 * l10) / l11
+        l31 = (m4 - l30 * l10) / l11
+        l22 = pivot(m4 - l20 * l20 - l21 * l21)
+        l32 = (m5 - l30 * l20 - l31 * l21) / l22
+        l33 = pivot(m6 - l30 * l30 - l31 * l31 - l32 * l32)
+        z0 = b0 / l00
+        z1 = (b1 - l10 * z0) / l11
+        z2 = (b2 - l20 * z0 - l21 * z1) / l22
+        z3 = (b3 - l30 * z0 - l31 * z1 - l32 * z2) / l33
+        c3 = z3 / l33
+        c2 = (z2 - l32 * c3) / l22
+        c1 = (z1 - l21 * c2 - l31 * c3) / l11
+        c0 = (z0 - l10 * c1 - l20 * c2 - l30 * c3) / l00
+    out = np.stack([c0, c1 / h, 2.0 * c2 / h**2])
     out[:, ~good] = np.nan
     return out
 
@@ -124,11 +142,20 @@ def _solve(mom: np.ndarray, b: np.ndarray, h: np.ndarray | float, ok: np.ndarray
 def _correlate(y: np.ndarray, kernels: np.ndarray) -> np.ndarray:
     """Correlate y (F, K) along axis 0 with each odd kernel (m, n) → (m, F, K), zeros outside.
 
-    By FFT, transforming y once for all kernels.
+    Short kernels (the thesis's 5-sample window) as shifted sums, longer ones by FFT,
+    transforming y once for all kernels.
     """
     F = y.shape[0]
     n = kernels.shape[1]
     half = (n - 1) // 2
+    if n <= _DIRECT_MAX:
+        pad = np.zeros((F + n - 1,) + y.shape[1:])
+        pad[half : half + F] = y
+        out = np.zeros((len(kernels), *y.shape))
+        for j, kern in enumerate(kernels):
+            for t in np.flatnonzero(kern):
+                out[j] += kern[t] * pad[t : t + F]
+        return out
     nfft = scipy.fft.next_fast_len(F + n - 1, real=True)
     Y = scipy.fft.rfft(y, nfft, axis=0)
     Kf = scipy.fft.rfft(kernels[:, ::-1], nfft, axis=1)  # correlation = convolution, reversed
@@ -139,11 +166,12 @@ def _correlate(y: np.ndarray, kernels: np.ndarray) -> np.ndarray:
 
 
 def _fit_all(
-    y: np.ndarray, valid: np.ndarray, g: np.ndarray, n: int, min_points: int
+    y: np.ndarray, valid: np.ndarray, g: np.ndarray, n: int, min_points: int, unit: bool
 ) -> np.ndarray:
     """The correlation form of the local fits: (3, F, K) value, d/dk, d²/dk².
 
-    valid: finite input samples (where a result is wanted); g: their fit weights.
+    valid: finite input samples (where a result is wanted); g: their fit weights, 1 at
+    every valid sample when ``unit`` (no robustness weights yet).
     """
     F, K = y.shape
     half = (n - 1) // 2
@@ -156,25 +184,37 @@ def _fit_all(
     if F - 2 * half > 0:
         B = _correlate(gy, kern[: _DEG + 1])[:, rows]  # (4, F', K)
         count = csum[n:] - csum[: F - n + 1]  # valid samples per centred window
-        A0 = _hankel(kern.sum(axis=1))
-        unit = np.all(g[valid] == 1.0) if valid.any() else True
-        whole = (count == n) & unit
-        # Gap-free windows: one fixed inverse, i.e. three fixed filters.
-        M = np.linalg.inv(A0)[:3] * np.array([1.0, 1.0 / h, 2.0 / h**2])[:, None]
-        fixed = np.tensordot(M, B, axes=1)
-        out[:, rows] = np.where(whole, fixed, np.nan)
+        whole = (count == n) if unit else np.zeros(count.shape, bool)
+        if unit:
+            # Gap-free windows: one fixed inverse, i.e. three fixed filters.
+            A0 = _hankel(kern.sum(axis=1))
+            M = np.linalg.inv(A0)[:3] * np.array([1.0, 1.0 / h, 2.0 / h**2])[:, None]
+            out[:, rows] = np.where(whole, np.tensordot(M, B, axes=1), np.nan)
         part = ~whole & valid[rows] & (count >= min_points)
         if part.any():
             cols = np.flatnonzero(part.any(axis=0))
-            # Columns with the same weights (x, y, z of one marker) share their moments.
-            # (A dict on the raw bytes: np.unique(axis=0) sorts and is ~20× slower here.)
-            first: dict[bytes, int] = {}
-            inv = np.array([first.setdefault(g[:, k].tobytes(), len(first)) for k in cols])
-            uniq = g[:, cols[np.unique(inv, return_index=True)[1]]]
+            if unit:
+                # Columns with the same gaps (x, y, z of one marker) share their moments.
+                # (A dict on the raw bytes: np.unique(axis=0) sorts, ~20× slower here.)
+                first: dict[bytes, int] = {}
+                inv = np.array([first.setdefault(g[:, k].tobytes(), len(first)) for k in cols])
+                uniq = g[:, cols[np.unique(inv, return_index=True)[1]]]
+            else:  # robustness weights differ from column to column
+                inv, uniq = np.arange(len(cols)), g[:, cols]
             Am = _correlate(uniq, kern)[:, rows]  # (7, F', unique columns)
-            r, c = np.nonzero(part[:, cols])
-            sub = _solve(Am[:, r, inv[c]], B[:, r, cols[c]], h, np.ones(len(r), bool))
-            out[:, half + r, cols[c]] = sub
+            if part[:, cols].mean() > 0.5:
+                # Mostly refitted (robustness weights): solve the whole block in place
+                # rather than gather and scatter the samples.
+                Ab = Am if len(uniq) == len(cols) else Am[:, :, inv]
+                Bb = B if len(cols) == K else B[:, :, cols]
+                pc = part[:, cols]
+                sub = _solve(Ab, Bb, h, pc)  # elementwise: any trailing shape
+                blk = out[:, rows][:, :, cols]
+                out[:, half : F - half, cols] = np.where(pc, sub, blk)
+            else:
+                r, c = np.nonzero(part[:, cols])
+                sub = _solve(Am[:, r, inv[c]], B[:, r, cols[c]], h, np.ones(len(r), bool))
+                out[:, half + r, cols[c]] = sub
 
     # The two ends: windows 0…n−1 and F−n…F−1, with per-row asymmetric kernels.
     if F >= n:
@@ -199,7 +239,7 @@ def _fit_all(
 
 
 def _fit_each(
-    y: np.ndarray, valid: np.ndarray, g: np.ndarray, n: int, min_points: int
+    y: np.ndarray, valid: np.ndarray, g: np.ndarray, n: int, min_points: int, unit: bool
 ) -> np.ndarray:
     """Reference: every sample's window built and fitted on its own → (3, F, K)."""
     F, K = y.shape
@@ -220,6 +260,29 @@ def _fit_each(
         ok = valid[:, c] & ((g[pos, c] > 0).sum(axis=1) >= min_points)
         mom = np.einsum("fj,fjm->mf", w, u[..., None] ** np.arange(2 * _DEG + 1))
         out[:, :, c] = _solve(mom, np.einsum("fmj,fj->mf", XtW, vals), h, ok)
+    return out
+
+
+def _robust_fit(fit, y, valid, n: int, min_points: int, robust_iters: int) -> np.ndarray:
+    """``fit`` with unit weights, then ``robust_iters`` bisquare reweightings (Cleveland
+    1979: scale 6 × median |residual| per series) → (3, F, K); NaN where not valid.
+
+    A reweighted fit that is undetermined keeps the previous iteration's fit.
+    """
+    g = valid.astype(float)
+    out = fit(y, valid, g, n, min_points, True)
+    for _ in range(robust_iters):
+        resid = np.abs(y - out[0])
+        s = 6.0 * np.nanmedian(np.where(valid, resid, np.nan), axis=0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            u = resid / np.where(s > 0, s, np.inf)
+        g = np.where(valid & (u < 1), (1 - u**2) ** 2, 0.0)
+        # Where the bisquare weights leave fewer than min_points (or a singular cubic),
+        # the sample keeps its previous fit rather than becoming NaN: on a 5-sample window
+        # a cubic has one spare degree of freedom, and two rejected samples are common.
+        new = fit(y, valid, g, n, min_points, False)
+        out = np.where(np.isnan(new), out, new)
+    out[:, ~valid] = np.nan
     return out
 
 
@@ -257,16 +320,13 @@ def lowess(
     valid = np.isfinite(flat)
     min_points = max(6, n // 2) if min_points is None else min_points
     fit = _fit_all if fast else _fit_each
-    g = valid.astype(float)
-    out = fit(flat, valid, g, n, min_points)
-    for _ in range(robust_iters):
-        resid = np.abs(flat - out[0])
-        s = 6.0 * np.nanmedian(np.where(valid, resid, np.nan), axis=0)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            u = resid / np.where(s > 0, s, np.inf)
-        g = np.where(valid & (u < 1), (1 - u**2) ** 2, 0.0)
-        out = fit(flat, valid, g, n, min_points)
-    out[:, ~valid] = np.nan
+    out = np.empty((3,) + flat.shape)
+    # Series are independent: fit them in blocks of columns small enough that every
+    # temporary of the fits stays in cache (on whole arrays the arithmetic waits on memory).
+    step = max(1, _BLOCK // F)
+    for c in range(0, flat.shape[1], step):
+        blk = slice(c, c + step)
+        out[:, :, blk] = _robust_fit(fit, flat[:, blk], valid[:, blk], n, min_points, robust_iters)
     return Smoothed(
         out[0].reshape(shape), (out[1] / dt).reshape(shape), (out[2] / dt**2).reshape(shape)
     )

@@ -51,15 +51,18 @@ def test_cubic_reproduced_exactly(gaps, window):
     assert np.isnan(s.value[ok]).sum() <= (0.01 * ok.sum() if window == 9 and gaps else 0)
 
 
-@pytest.mark.parametrize("robust", [0, 2])
+@pytest.mark.parametrize(("window", "robust", "min_points"), [(41, 0, None), (41, 2, None),
+                                                             (5, 0, 5), (5, 3, 4)])  # fmt: skip
 @pytest.mark.parametrize("gaps", [False, True])
-def test_fast_and_per_sample_paths_agree(gaps, robust):
+def test_fast_and_per_sample_paths_agree(gaps, window, robust, min_points):
+    # window 41: correlations by FFT; window 5 (the benchmark's): by shifted sums
     rng = np.random.default_rng(3)
     y = np.cumsum(rng.normal(size=(700, 6)), axis=0)  # rough data: the filters differ there
     if gaps:
         y = with_gaps(y)
-    fast = lowess(y, DT, 41, robust_iters=robust)
-    slow = lowess(y, DT, 41, robust_iters=robust, fast=False)
+    kw = dict(robust_iters=robust, min_points=min_points)
+    fast = lowess(y, DT, window, **kw)
+    slow = lowess(y, DT, window, **kw, fast=False)
     for a, b in (
         (fast.value, slow.value),
         (fast.d1 * DT, slow.d1 * DT),
@@ -67,6 +70,32 @@ def test_fast_and_per_sample_paths_agree(gaps, robust):
     ):
         scale = np.nanmax(np.abs(b))
         np.testing.assert_allclose(a / scale, b / scale, atol=1e-12, equal_nan=True)
+
+
+def test_blocks_of_series_are_independent():
+    # lowess fits wide arrays in blocks of columns: each series must come out as if alone
+    rng = np.random.default_rng(5)
+    y = np.cumsum(rng.normal(size=(200, 1500)), axis=0)
+    y[50:60, 700] = np.nan
+    whole = lowess(y, DT, 5, robust_iters=3, min_points=4)
+    for k in (0, 163, 164, 700, 1499):  # 163/164: either side of a block boundary
+        one = lowess(y[:, k : k + 1], DT, 5, robust_iters=3, min_points=4)
+        scale = np.nanmax(np.abs(one.d1))
+        np.testing.assert_allclose(whole.d1[:, k] / scale, one.d1[:, 0] / scale, atol=1e-12,
+                                   equal_nan=True)  # fmt: skip
+
+
+def test_robust_refit_that_is_undetermined_keeps_its_previous_fit():
+    # A cubic on 5 samples has one spare degree of freedom: on smooth noise-free data the
+    # bisquare weights often reject two samples of a window. Those samples keep the
+    # previous fit (here: the plain one, to within the robust fit's own change), never NaN.
+    t = np.arange(200) / 200
+    y = np.sin(2 * np.pi * 30 * t)[:, None] * np.array([1.0, 0.5, 2.0])
+    plain = lowess(y, 1 / 200, 5, min_points=4)
+    robust = lowess(y, 1 / 200, 5, robust_iters=3, min_points=4)
+    assert np.isfinite(robust.value).all() and np.isfinite(robust.d1).all()
+    rel = np.abs(robust.d1 - plain.d1).max() / np.abs(plain.d1).max()
+    assert 0 < rel < 0.5
 
 
 def test_shape_and_time_axis():
