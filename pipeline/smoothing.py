@@ -34,6 +34,7 @@ Arrays: y is (F, ...) with time on axis 0; derivatives are per second (``dt`` in
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,23 +71,36 @@ def _tricube(u: np.ndarray) -> np.ndarray:
     return np.clip(1.0 - np.abs(u) ** 3, 0.0, None) ** 3
 
 
+def _readonly(*arrays: np.ndarray) -> None:
+    for a in arrays:
+        a.flags.writeable = False
+
+
+@functools.lru_cache(maxsize=32)
 def _moment_kernels(n: int) -> tuple[np.ndarray, float]:
-    """Kernels w·u^m, m = 0…6, (7, n) of the centred window, and its h (samples)."""
+    """Kernels w·u^m, m = 0…6, (7, n) of the centred window, and its h (samples). Cached
+    (read-only): every block of series of a call, and every call, shares them."""
     half = (n - 1) // 2
     k = np.arange(-half, half + 1, dtype=float)
     h = half + 1.0
     u = k / h
-    return _tricube(u) * u ** np.arange(2 * _DEG + 1)[:, None], h
+    kern = _tricube(u) * u ** np.arange(2 * _DEG + 1)[:, None]
+    _readonly(kern)
+    return kern, h
 
 
-def _edge_kernels(n: int, F: int) -> tuple[np.ndarray, np.ndarray]:
-    """Kernels (half, 7, n) and h (half,) of the first half samples (window 0…n−1)."""
+@functools.lru_cache(maxsize=32)
+def _edge_kernels(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Kernels (half, 7, n) and h (half,) of the first half samples (window 0…n−1).
+    Cached (read-only)."""
     half = (n - 1) // 2
     i = np.arange(half)[:, None]
     k = np.arange(n)[None, :] - i  # (half, n)
     h = np.abs(k).max(axis=1) + 1.0
     u = k / h[:, None]
-    return _tricube(u)[:, None, :] * u[:, None, :] ** np.arange(2 * _DEG + 1)[None, :, None], h
+    ek = _tricube(u)[:, None, :] * u[:, None, :] ** np.arange(2 * _DEG + 1)[None, :, None]
+    _readonly(ek, h)
+    return ek, h
 
 
 def _hankel(mom: np.ndarray) -> np.ndarray:
@@ -218,7 +232,7 @@ def _fit_all(
 
     # The two ends: windows 0…n−1 and F−n…F−1, with per-row asymmetric kernels.
     if F >= n:
-        ek, eh = _edge_kernels(n, F)
+        ek, eh = _edge_kernels(n)
         for seg, rows_e, flip in (
             (slice(0, n), np.arange(half), False),
             (slice(F - n, F), np.arange(F - 1, F - half - 1, -1), True),
