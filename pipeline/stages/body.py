@@ -249,12 +249,21 @@ def compute(ctx: Context) -> StageResult:
     window = window_samples(cfg.body_window, cfg.fps, hz)
     kin = body_kinematics(m.R_LB, m.com, 1.0 / cfg.fps, window)
     df = _table(m, kin)
+    # The smoothed pose is NaN also where a window holds too few measured poses (next to
+    # gaps): the count users see is that of the table, and the difference gets a warning.
+    n_nan = int(df["yaw_deg"].isna().sum())
+    if n_nan > n_missing:
+        ctx.warn(
+            f"pose NaN in {n_nan - n_missing} more frames next to gaps: fewer measured poses "
+            f"than a fit needs in the {window}-sample smoothing window"
+        )
 
     has_omega = np.isfinite(kin.omega).all(axis=1)
     n_quat = int(np.count_nonzero(kin.use_quaternion & has_omega))
     summary: dict[str, Any] = {
         "frames": len(df),
-        "frames_without_pose": n_missing,
+        "frames_without_pose": n_nan,
+        "frames_without_measured_pose": n_missing,
         "wingbeat_hz": round(float(hz), 4),
         "wingbeat_source": hz_source,
         "body_window_wingbeats": cfg.body_window,
@@ -345,6 +354,7 @@ def _skip(cfg: TrialConfig) -> str | None:
 
 
 STAGE = Stage(
+    version=2,
     name="body",
     outputs=("body.parquet",),
     compute=compute,

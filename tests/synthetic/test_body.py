@@ -192,6 +192,11 @@ def test_missing_yframe_marker_gives_nan_pose_and_leaves_the_rest(noise_free, tm
         np.testing.assert_array_equal(after[col].isna().to_numpy(), was_nan | blank, err_msg=col)
     assert after.loc[blank, "omega_source"].isna().all()
     assert after.loc[blank, "euler_branch"].isna().all()
+    # The manifest counts what the table holds
+    man = json.loads((gap / "dfpipe" / "manifest.json").read_text())
+    summ = next(e for e in man["stages"] if e["name"] == "body")["summary"]
+    assert summ["frames_without_pose"] == int(after["yaw_deg"].isna().sum())
+    assert summ["frames_without_measured_pose"] == int((was_nan | blank).sum())
     # Frames whose windows do not reach the gap are untouched; those beside it are fitted
     # without it (asymmetric windows), still within the smoothing's bias of the truth.
     half = 45

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -147,6 +149,16 @@ def test_two_marker_wings_at_the_preset_noise(tmp_path):
     # the inner bead's 3 mm lever is 0.1 mm·√1.36 / 3 mm = 2.2°).
     assert _rms(m.stroke_deg - m.stroke_deg_true) <= 3.0
     assert _rms(m.pitch_deg - m.pitch_deg_true) <= 3.0
+    # At 200 fps the 7-sample body window loses frames beside the gaps too: the manifest
+    # counts the table's NaN frames, and says how many more than the measured gaps.
+    body = pd.read_parquet(trial / "dfpipe" / "body.parquet")
+    man = json.loads((trial / "dfpipe" / "manifest.json").read_text())
+    entry = next(e for e in man["stages"] if e["name"] == "body")
+    n_nan = int(body["yaw_deg"].isna().sum())
+    assert entry["summary"]["frames_without_pose"] == n_nan
+    extra = n_nan - entry["summary"]["frames_without_measured_pose"]
+    assert extra > 0
+    assert any(f"pose NaN in {extra} more frames next to gaps" in w for w in man["warnings"])
 
 
 def test_wing_marker_smoothing_option(tmp_path):
