@@ -94,6 +94,7 @@ def compute(ctx: Context) -> StageResult:
         df = long_table(cfg, pts.data, pts.names)
         df["residual_px"] = np.nan
         df["n_cams"] = np.zeros(len(df), dtype="int64")
+        df["dropped_cam"] = pd.array([None] * len(df), dtype="string")
         summary = {"source": "3D track file", "frames": pts.n_frames, "points": pts.n_points}
         units = {**UNITS_2D, **dict.fromkeys("xyz", cfg.units)}
         return StageResult({"points3d.parquet": Table(df, units)}, summary=summary)
@@ -106,7 +107,11 @@ def compute(ctx: Context) -> StageResult:
     df["n_cams"] = tri.n_cams.ravel().astype("int64")
     dropped = tri.dropped.ravel()
     cam_names = np.array([*cfg.cameras.names, None], dtype=object)
-    df["dropped_cam"] = cam_names[np.where(dropped >= 0, dropped, len(cam_names) - 1)]
+    # A string column even when no camera was dropped (all null), so that the schema of
+    # points3d.parquet does not depend on the data.
+    df["dropped_cam"] = pd.array(
+        cam_names[np.where(dropped >= 0, dropped, len(cam_names) - 1)], dtype="string"
+    )
 
     named = cfg.marker_names()
     names = [named.get(p + 1, pts.names[p]) for p in range(pts.n_points)]
@@ -147,6 +152,7 @@ def _skip(cfg: TrialConfig) -> str | None:
 
 
 STAGE = Stage(
+    version=2,
     name="triangulation",
     outputs=("points3d.parquet",),
     compute=compute,
