@@ -2,6 +2,7 @@
 
     dfpipe run TRIAL [--out DIR] [--force] [--stages a,b]
     dfpipe validate TRIAL
+    dfpipe export-dlt TRIAL FILE [--out DIR]
     dfpipe synth OUT [--preset small-arena|large-arena] [--seed N] [...]
     dfpipe bench angular-velocity [--repeats 500] [--seed N] [--out DIR]
 
@@ -86,6 +87,30 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_export_dlt(args: argparse.Namespace) -> int:
+    import pandas as pd
+
+    from dfpipe.calibration.camera import DLT_COLUMNS
+
+    from .config import load_trial
+    from .pointfiles import write_dlt
+
+    cfg = load_trial(args.trial)
+    src = (Path(args.out) if args.out else cfg.root / "dfpipe") / "calibration.parquet"
+    if not src.is_file():
+        raise TrialError(src, None, "no calibration: run `dfpipe run` on the trial first")
+    df = pd.read_parquet(src)
+    missing = [c for c in ["camera", *DLT_COLUMNS] if c not in df.columns]
+    if missing:
+        raise TrialError(src, missing[0], "column missing: not a dfpipe calibration table")
+    write_dlt(args.file, df[DLT_COLUMNS].to_numpy(dtype=float))
+    cams = ", ".join(map(str, df["camera"]))
+    print(f"DLT coefficients of {len(df)} cameras ({cams}, in that column order) → {args.file}")
+    if "k1" in df.columns and df["k1"].notna().any():
+        print("  note: the lens distortion (k1, k2) of calibration.parquet is not in a DLT file")
+    return 0
+
+
 def _cmd_synth(args: argparse.Namespace) -> int:
     from .synth import make_trial, write_trial
 
@@ -148,6 +173,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     v.add_argument("trial", help="the trial folder (holds trial.toml)")
     v.set_defaults(func=_cmd_validate)
+
+    x = sub.add_parser(
+        "export-dlt",
+        help="write a trial's calibration as a DLTdv coefficient file",
+        description="Write the DLT coefficients of TRIAL's calibration.parquet as a DLTdv / "
+        "easyWand coefficient file (11 rows, one column per camera in [cameras] order, the "
+        "trial's pixel origin), e.g. to digitise with the calibration in DLTdv. Lens "
+        "distortion, when modelled, is not part of a DLT file.",
+    )
+    x.add_argument("trial", help="the trial folder (holds trial.toml)")
+    x.add_argument("file", help="the coefficient file to write (CSV)")
+    x.add_argument("--out", help="the trial's output folder, if not TRIAL/dfpipe")
+    x.set_defaults(func=_cmd_export_dlt)
 
     s = sub.add_parser(
         "synth",

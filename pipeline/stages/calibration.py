@@ -17,7 +17,7 @@ from dfpipe.calibration.dlt import decompose, flip_v
 
 from ..config import TrialConfig
 from ..errors import TrialError
-from ..pointfiles import dlt_text, read_control, read_dlt, read_xypts
+from ..pointfiles import read_control, read_dlt, read_xypts
 from ..runner import Context, Stage, StageResult, Table
 
 __all__ = ["STAGE", "load_rig"]
@@ -234,6 +234,10 @@ def compute(ctx: Context) -> StageResult:
     )
     df = pd.concat([rig.to_frame(), stats.reset_index(drop=True)], axis=1)
     df["n_points"] = df["n_points"].astype("int64")
+    # The spec's column order: camera, L1…L11, reproj_rms_px, n_points, then the distortion
+    # and wand columns when present.
+    first = ["camera", *DLT_COLUMNS, "reproj_rms_px", "n_points"]
+    df = df[first + [c for c in df.columns if c not in first]]
     units = dict(UNITS)
     if "wand_length_mean" in df:
         units["wand_length_mean"] = units["wand_length_std"] = cfg.units
@@ -242,13 +246,8 @@ def compute(ctx: Context) -> StageResult:
         "reproj_rms_px": dict(zip(df["camera"], df["reproj_rms_px"].round(4), strict=True)),
         **summary,
     }
-    # The coefficients also as a DLTdv/easyWand file (the trial's pixel origin), so the
-    # calibration can be loaded back into DLTdv for digitising or checking.
-    return StageResult(
-        {"calibration.parquet": Table(df, units)},
-        summary=summary,
-        texts={"dlt_coefs.csv": dlt_text(rig.dlt)},
-    )
+    # The spec's outputs only; `dfpipe export-dlt` writes the coefficients as a DLTdv file.
+    return StageResult({"calibration.parquet": Table(df, units)}, summary=summary)
 
 
 def _inputs(cfg: TrialConfig) -> list:
@@ -287,8 +286,9 @@ def _skip(cfg: TrialConfig) -> str | None:
 
 
 STAGE = Stage(
+    version=2,
     name="calibration",
-    outputs=("calibration.parquet", "dlt_coefs.csv"),
+    outputs=("calibration.parquet",),
     compute=compute,
     inputs=_inputs,
     params=_params,

@@ -170,3 +170,43 @@ def test_warns_on_left_handed_dlt(tmp_path):
     write_dlt(tmp_path / "calibration" / "dlt_coefs.csv", L)
     assert main(["run", str(tmp_path), "--quiet"]) == 0
     assert any("left-handed lab frame" in w for w in _warnings(tmp_path))
+
+
+@pytest.mark.parametrize("origin", ["top-left", "bottom-left"])
+def test_export_dlt_round_trips_the_calibration(tmp_path, origin):
+    from dfpipe.pipeline.pointfiles import read_dlt
+
+    _, L = write_dlt_trial(tmp_path / "t", origin=origin)
+    assert main(["run", str(tmp_path / "t"), "--quiet"]) == 0
+    out = tmp_path / "coefs.csv"
+    assert main(["export-dlt", str(tmp_path / "t"), str(out)]) == 0
+    # the given coefficients, in the trial's pixel origin and camera order, at full precision
+    np.testing.assert_array_equal(
+        read_dlt(out, 3), read_dlt(tmp_path / "t" / "calibration" / "dlt_coefs.csv", 3)
+    )
+    np.testing.assert_allclose(read_dlt(out, 3), L, rtol=1e-15)
+
+
+def test_export_dlt_needs_a_calibration(tmp_path, capsys):
+    write_dlt_trial(tmp_path)
+    assert main(["export-dlt", str(tmp_path), str(tmp_path / "x.csv")]) == 2
+    err = capsys.readouterr().err
+    assert "calibration.parquet" in err and "run `dfpipe run`" in err
+    assert not (tmp_path / "x.csv").exists()
+
+
+def test_calibration_alone_writes_calibration_parquet_only(tmp_path):
+    # trial-format.md: "A trial may also be a calibration alone (no [tracks]): dfpipe run
+    # then writes calibration.parquet only" (and the run's manifest).
+    write_dlt_trial(tmp_path)
+    toml = tmp_path / "trial.toml"
+    toml.write_text(toml.read_text().split("[tracks]")[0])
+    (tmp_path / "tracks_xypts.csv").unlink()
+    assert main(["run", str(tmp_path), "--quiet"]) == 0
+    assert sorted(p.name for p in (tmp_path / "dfpipe").iterdir()) == [
+        "calibration.parquet",
+        "manifest.json",
+    ]
+    cal = pd.read_parquet(tmp_path / "dfpipe" / "calibration.parquet")
+    assert list(cal.columns[:15]) == ["trial", "camera", *[f"L{i}" for i in range(1, 12)],
+                                      "reproj_rms_px", "n_points"]  # fmt: skip
