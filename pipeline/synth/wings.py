@@ -22,7 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..euler import wing_angles_to_matrix
+from ..euler import wing_angles_to_matrix, zyx_to_matrix
+from ..strokeplane import fit_stroke_plane
+from ..wings import unwrap, wing_angles
 from .presets import Preset, WingPair
 
 __all__ = [
@@ -30,12 +32,14 @@ __all__ = [
     "STATIONS",
     "WINGS",
     "WingMotion",
+    "spec_stroke_planes",
     "stroke_frame",
     "wing_local_markers",
     "wing_motion",
 ]
 
 WINGS = ("LF", "RF", "LH", "RH")
+PAIRS = {"fore": ("LF", "RF"), "hind": ("LH", "RH")}
 STATIONS = ("inner", "mid", "outer")
 ROLES = ("LE", "C", "TE")
 MIRROR = np.diag([1.0, -1.0, 1.0])  # reflection through the body x–z plane
@@ -134,3 +138,50 @@ def wing_motion(p: Preset, t: np.ndarray, phase0: float) -> dict[str, WingMotion
             name, angles, rates, R_BW1, markers, hinge_left if left else MIRROR @ hinge_left
         )
     return out
+
+
+def _rate_matrix(angles: np.ndarray) -> np.ndarray:
+    """M (F, 3, 3) with ṘRᵀ = [M · (φ̇w, θ̇w, ψ̇w)]× for R = Rz(φw) · Ry'(θw) · Rx(−ψw).
+
+    The columns are the axes the three angles turn about, in the outer frame: z, then
+    −Rz(φw) y (Ry' turns the other way to scipy's Ry), then −Rz(φw) Ry'(θw) x (the pitch
+    enters as Rx(−ψw)).
+    """
+    zero = np.zeros(len(angles))
+    Rz = zyx_to_matrix(angles[:, 0], zero, zero)
+    Rzy = zyx_to_matrix(angles[:, 0], angles[:, 1], zero)
+    ez = np.broadcast_to([0.0, 0.0, 1.0], (len(angles), 3))
+    return np.stack([ez, -Rz[:, :, 1], -Rzy[:, :, 0]], axis=-1)
+
+
+def spec_stroke_planes(
+    wings: dict[str, WingMotion], p: Preset
+) -> tuple[dict[str, tuple[float, float, float]], dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """The stroke planes as conventions.md defines them, and the wing angles against them.
+
+    The generator flaps each wing about its preset plane (γ, β, η); conventions.md defines
+    a pair's plane as the (γ, β, η) minimising Σ θw² over both wings' frames, which with a
+    deviation differs from the preset's by up to ~1°. A pipeline given perfect data
+    returns that minimum, so the truth tables hold it too: planes (γ, β, η) in rad per
+    pair, and per wing (angles, rates), (F, 3) each, rad and rad/s, against its pair's
+    plane, the rates exact (from the generator's analytic rates, not differentiated).
+
+    With R_SW' = R_BS'ᵀ · R_BS · R_SW · Rz(η' − η) the spatial angular velocity is turned
+    by the constant R_BS'ᵀ R_BS, so the new rates solve M(a') ȧ' = R_BS'ᵀ R_BS M(a) ȧ.
+    """
+    planes, angles = {}, {}
+    for pair, members in PAIRS.items():
+        wp = p.fore if pair == "fore" else p.hind
+        # left-wing coordinates: a right wing's frames were built mirrored, then reflected
+        left = {w: wings[w].R_BW1 if w[0] == "L" else MIRROR @ wings[w].R_BW1 for w in members}
+        fit = fit_stroke_plane(np.concatenate(list(left.values())))
+        g, b, e = fit.gamma, fit.beta, fit.eta
+        planes[pair] = (g, b, e)
+        preset_plane = stroke_frame(np.radians(wp.gamma_deg), np.radians(wp.beta_deg))
+        turn = stroke_frame(g, b).T @ preset_plane
+        for w in members:
+            a_new = unwrap(wing_angles(left[w], g, b, e))
+            omega = np.einsum("ij,fjk,fk->fi", turn, _rate_matrix(wings[w].angles), wings[w].rates)
+            rates = np.linalg.solve(_rate_matrix(a_new), omega[..., None])[..., 0]
+            angles[w] = (a_new, rates)
+    return planes, angles

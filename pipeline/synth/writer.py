@@ -27,7 +27,7 @@ import pandas as pd
 from ..io import write_json, write_table
 from ..pointfiles import write_dlt, write_xypts, write_xyz
 from .generate import SynthTrial
-from .wings import WINGS
+from .wings import WINGS, spec_stroke_planes
 
 __all__ = ["dumps_toml", "trial_toml", "write_trial"]
 
@@ -225,12 +225,14 @@ def _body_table(s: SynthTrial) -> pd.DataFrame:
     )
 
 
-def _wings_table(s: SynthTrial) -> pd.DataFrame:
-    """frame × wing × station; a rigid wing has the same angles at every station."""
+def _wings_table(s: SynthTrial, angles: dict[str, tuple[np.ndarray, np.ndarray]]) -> pd.DataFrame:
+    """frame × wing × station; a rigid wing has the same angles at every station.
+
+    angles: per wing (angles, rates), rad and rad/s, against the spec's stroke plane."""
     stations = ("inner", "mid", "outer") if s.preset.is_2d else ("span",)
     parts = []
     for w in WINGS:
-        a, r = np.degrees(s.wings[w].angles), np.degrees(s.wings[w].rates)
+        a, r = np.degrees(angles[w][0]), np.degrees(angles[w][1])
         cols = {f"{n}_deg": a[:, i] for i, n in enumerate(_WING_ANGLES)}
         cols |= {f"{n}_rate": r[:, i] for i, n in enumerate(_WING_ANGLES)}
         parts += [
@@ -300,22 +302,25 @@ def truth_tables(s: SynthTrial) -> dict[str, pd.DataFrame]:
         {"trial": s.name, "wing": w, **dict(zip(_XYZ, s.wings[w].hinge.tolist(), strict=True))}
         for w in WINGS
     ]
+    # The planes as conventions.md defines them (the least-squares minimum over the true
+    # wing frames), not the preset's: see ``spec_stroke_planes``; truth.json keeps both.
+    spec_planes, spec_angles = spec_stroke_planes(s.wings, p)
     planes = [
         {
             "trial": s.name,
             "pair": pair,
-            "gamma_deg": wp.gamma_deg,
-            "beta_deg": wp.beta_deg,
-            "eta_deg": wp.eta_deg,
+            **dict(
+                zip(("gamma_deg", "beta_deg", "eta_deg"), np.degrees(gbe).tolist(), strict=True)
+            ),
         }
-        for pair, wp in (("fore", p.fore), ("hind", p.hind))
+        for pair, gbe in spec_planes.items()
     ]
     out = {
         "points3d": _points3d_table(s),
         "body": _body_table(s),
         "hinges": pd.DataFrame(hinges),
         "stroke_planes": pd.DataFrame(planes),
-        "wings": _wings_table(s),
+        "wings": _wings_table(s, spec_angles),
     }
     if p.is_2d:
         out["cameras"] = _cameras_table(s)
@@ -376,6 +381,11 @@ def truth_json(s: SynthTrial) -> dict[str, Any]:
             "fore": _dataclass_dict(p.fore),
             "hind": _dataclass_dict(p.hind),
         },
+        "stroke_planes": (
+            "wing_pairs holds the planes the generator flaps about; stroke_planes.parquet "
+            "and wings.parquet hold the least-squares planes of conventions.md (the minimum "
+            "of the squared deviation over the true wing frames) and the angles against them"
+        ),
         "gravity": [0.0, 0.0, -1.0],
         "lab_frame": "defined exactly by the axis points (origin, +x, +y); +z against gravity",
         "anatomy": {

@@ -22,9 +22,11 @@ from dfpipe.calibration.triangulate import triangulate
 from dfpipe.pipeline.config import load_trial
 from dfpipe.pipeline.euler import matrix_to_zyx, zyx_to_matrix
 from dfpipe.pipeline.pointfiles import read_dlt, read_xypts, read_xyz
+from dfpipe.pipeline.strokeplane import fit_stroke_plane
 from dfpipe.pipeline.synth import PRESETS, make_trial, write_trial
 from dfpipe.pipeline.synth.body import body_motion
 from dfpipe.pipeline.synth.presets import apply_overrides
+from dfpipe.pipeline.synth.wings import spec_stroke_planes
 from dfpipe.pipeline.synth.writer import dumps_toml, truth_tables
 
 VOLUME = 150.0  # mm, the small arena's filming volume
@@ -485,12 +487,12 @@ def test_com_hangs_straight_below_the_vertex(clean):
 # -- wing truth ------------------------------------------------------------------------------
 @pytest.mark.parametrize("deviation", [3.0, 0.0])
 def test_wing_angles_rebuilt_from_markers_match_the_truth(tmp_path, deviation):
-    _, truth_dir = write_trial(
-        make_trial(
-            seed=8, n_frames=160, noise_px=0.0, deviation_deg=deviation, pitch_asymmetry_deg=6.0
-        ),
-        tmp_path / "t",
+    synth = make_trial(
+        seed=8, n_frames=160, noise_px=0.0, deviation_deg=deviation, pitch_asymmetry_deg=6.0
     )
+    _, truth_dir = write_trial(synth, tmp_path / "t")
+    # The truth's angles are those of the markers against the truth's planes, which are
+    # conventions.md's least-squares planes of the true wing frames.
     ref = reference_wing_angles(truth_dir, two_marker=False)
     wings = _truth(truth_dir, "wings")
     assert len(wings) == 160 * 4 * 3
@@ -498,17 +500,49 @@ def test_wing_angles_rebuilt_from_markers_match_the_truth(tmp_path, deviation):
         sel = wings[(wings.wing == w) & (wings.station == st)].sort_values("frame")
         truth = sel[["stroke_deg", "deviation_deg", "pitch_deg"]].to_numpy()
         np.testing.assert_allclose(angles, truth, atol=1e-9, err_msg=f"{w} {st}")
-    dev = wings.deviation_deg.abs().max()
-    assert dev == pytest.approx(deviation, abs=0.01) if deviation else dev < 1e-12
-    # Flapping as specified: stroke ±~38°, pitch 30° down / ~140° up, hind leading the fore.
-    lf = wings[(wings.wing == "LF") & (wings.station == "mid")]
-    assert 70 < np.ptp(lf.stroke_deg) < 80
-    assert lf.pitch_deg.min() == pytest.approx(30 + 3, abs=1) and lf.pitch_deg.max() > 135
-    rf = wings[(wings.wing == "RF") & (wings.station == "mid")]
-    np.testing.assert_allclose(lf.pitch_deg.to_numpy() - rf.pitch_deg.to_numpy(), 6.0)
     planes = _truth(truth_dir, "stroke_planes").set_index("pair")
-    assert abs(planes.gamma_deg["hind"] - planes.gamma_deg["fore"]) == pytest.approx(20)
+    for pair in ("fore", "hind"):
+        members = ("LF", "RF") if pair == "fore" else ("LH", "RH")
+        R = np.concatenate(
+            [synth.wings[w].R_BW1 * (np.array([1.0, -1.0, 1.0])[:, None] if w[0] == "R" else 1.0)
+             for w in members]
+        )  # fmt: skip
+        fit = fit_stroke_plane(R)
+        got = planes.loc[pair, ["gamma_deg", "beta_deg", "eta_deg"]].to_numpy(float)
+        np.testing.assert_allclose(got, np.degrees([fit.gamma, fit.beta, fit.eta]), atol=1e-9)
+        gen = _truth(truth_dir, "truth.json")["wing_pairs"][pair]
+        gen_plane = [gen["gamma_deg"], gen["beta_deg"], gen["eta_deg"]]
+        if deviation:  # the least-squares plane is not the one the generator flaps about
+            assert 0.1 < np.abs(got - gen_plane).max() < 2.0
+        else:  # without deviation it is, and the angles are the generator's
+            np.testing.assert_allclose(got, gen_plane, atol=1e-9)
+    if not deviation:
+        assert wings.deviation_deg.abs().max() < 1e-9
+    # The generator flaps as specified: stroke ±~38°, pitch 30° down / ~140° up, deviation
+    # of the given amplitude, left − right pitch 6°, hind leading the fore.
+    gen = {w: np.degrees(m.angles) for w, m in synth.wings.items()}
+    assert np.abs(gen["LF"][:, 1]).max() == pytest.approx(deviation, abs=0.01)
+    assert 70 < np.ptp(gen["LF"][:, 0]) < 80
+    assert gen["LF"][:, 2].min() == pytest.approx(30 + 3, abs=1) and gen["LF"][:, 2].max() > 135
+    np.testing.assert_allclose(gen["LF"][:, 2] - gen["RF"][:, 2], 6.0)
+    pairs = _truth(truth_dir, "truth.json")["wing_pairs"]
+    assert abs(pairs["hind"]["gamma_deg"] - pairs["fore"]["gamma_deg"]) == pytest.approx(20)
     assert (planes.beta_deg.between(40, 60)).all()
+
+
+def test_wing_truth_rates_are_the_derivatives_of_its_angles():
+    # The truth's rates against the least-squares plane are exact (turned from the
+    # generator's analytic rates): a 4th-order central difference of the angles agrees to
+    # its own truncation error, which falls 256-fold per 4× the frame rate (measured
+    # 2.2e-4, 8.9e-7, 3.5e-9 at 4, 16 and 64 kHz over the same 50 ms).
+    synth = make_trial(seed=3, n_frames=800, fps=16000, noise_px=0.0, deviation_deg=3.0)
+    _, angles = spec_stroke_planes(synth.wings, synth.preset)
+    dt = 1.0 / synth.preset.fps
+    for w, (a, r) in angles.items():
+        fd = (a[:-4] - 8 * a[1:-3] + 8 * a[3:-1] - a[4:]) / (12 * dt)
+        rel = np.abs(fd - r[2:-2]).max(axis=0) / np.abs(r).max(axis=0)
+        assert rel.max() < 2e-6, (w, rel)
+        assert np.abs(r - synth.wings[w].rates).max() > 1e-3  # not the generator's rates
 
 
 def test_large_arena_writes_3d_tracks_and_no_calibration(large):
