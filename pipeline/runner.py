@@ -113,8 +113,13 @@ def stage_key(
     params: Mapping[str, Any],
     input_hashes: Mapping[str, str],
     upstream: Mapping[str, str],
+    common: Mapping[str, Any] | None = None,
 ) -> str:
-    """The identity of one stage's result: equal keys → the outputs can be reused."""
+    """The identity of one stage's result: equal keys → the outputs can be reused.
+
+    common : what every table of the run carries besides the stage's own parameters (the
+        trial name in the ``trial`` column, the length unit in the unit metadata).
+    """
     blob = json.dumps(
         {
             "stage": stage.name,
@@ -122,6 +127,7 @@ def stage_key(
             "params": params,
             "inputs": dict(sorted(input_hashes.items())),
             "upstream": dict(sorted(upstream.items())),
+            "common": dict(common or {}),
         },
         sort_keys=True,
         default=str,
@@ -181,6 +187,44 @@ def _outputs_intact(out_dir: Path, entry: Mapping[str, Any]) -> bool:
     return True
 
 
+def _record_failure(
+    out_dir: Path,
+    manifest: dict[str, Any],
+    registry: Mapping[str, Stage],
+    plan: list[Stage],
+    stage: Stage,
+    entries: dict[str, dict[str, Any]],
+    previous: Mapping[str, dict[str, Any]],
+    exc: Exception,
+) -> None:
+    """A stage raised: keep the folder consistent before the error propagates.
+
+    The failed stage's outputs from an earlier run, and those of every stage after it in
+    the plan, no longer follow from the inputs: they are removed (dfpipe's own files only,
+    as the manifest lists them), and the manifest records the failure.
+    """
+    entries[stage.name] = {"name": stage.name, "status": "failed", "error": str(exc),
+                           "outputs": []}  # fmt: skip
+    doomed = plan[plan.index(stage) :]
+    for st in doomed:
+        for name in (previous.get(st.name) or {}).get("outputs", []):
+            (out_dir / name).unlink(missing_ok=True)
+        if st is not stage:
+            entries.pop(st.name, None)
+    gone = {st.name for st in doomed} - {stage.name}
+    manifest["stages"] = [
+        entries.get(n) or previous[n]
+        for n in registry
+        if n not in gone and (n in entries or n in previous)
+    ]
+    manifest["warnings"] = [
+        f"{e['name']}: {w}" for e in manifest["stages"] for w in e.get("warnings", [])
+    ]
+    manifest["failed"] = stage.name
+    if out_dir.exists():
+        write_json(out_dir / MANIFEST, manifest)
+
+
 def run_trial(
     config: TrialConfig,
     registry: Mapping[str, Stage],
@@ -212,12 +256,13 @@ def run_trial(
     }
     keys: dict[str, str] = {}
     entries: dict[str, dict[str, Any]] = {}
+    common = {"trial": config.name, "units": config.units}
     t_all = time.perf_counter()
     for stage in plan:
         params = stage.params(config)
         reason = stage.skip(config)
         ins = {config.rel(p): hashes.get(config.rel(p), "missing") for p in stage.inputs(config)}
-        key = stage_key(stage, params, ins, {r: keys.get(r, "") for r in stage.requires})
+        key = stage_key(stage, params, ins, {r: keys.get(r, "") for r in stage.requires}, common)
         keys[stage.name] = key
         entry: dict[str, Any] = {"name": stage.name, "key": key, "params": params, "inputs": ins}
         old = previous.get(stage.name)
@@ -237,7 +282,11 @@ def run_trial(
             log(f"{stage.name}: running")
             ctx = Context(config, out_dir, log)
             t0 = time.perf_counter()
-            result = stage.compute(ctx)
+            try:
+                result = stage.compute(ctx)
+            except Exception as exc:
+                _record_failure(out_dir, manifest, registry, plan, stage, entries, previous, exc)
+                raise
             produced = set(result.tables) | set(result.texts)
             if produced != set(stage.outputs):
                 raise RuntimeError(

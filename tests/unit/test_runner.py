@@ -1,0 +1,66 @@
+"""The stage runner on a small DLT trial: what enters a stage's key, and what a failed stage
+leaves behind."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import pandas as pd
+import pytest
+
+from dfpipe.pipeline.cli import main
+from dfpipe.pipeline.config import load_trial
+from dfpipe.pipeline.errors import TrialError
+from dfpipe.pipeline.runner import run_trial
+from dfpipe.pipeline.stages import REGISTRY
+from tests.conftest import write_dlt_trial
+
+
+def _statuses(manifest: dict) -> dict[str, str]:
+    return {e["name"]: e["status"] for e in manifest["stages"]}
+
+
+def _quiet(msg: str) -> None:
+    pass
+
+
+def test_trial_name_and_units_enter_every_stage_key(tmp_path):
+    write_dlt_trial(tmp_path)
+    assert main(["run", str(tmp_path), "--quiet"]) == 0
+    toml = tmp_path / "trial.toml"
+    toml.write_text(toml.read_text().replace("[trial]\n", '[trial]\nname = "renamed"\n'))
+    man = run_trial(load_trial(tmp_path), REGISTRY, log=_quiet)
+    assert _statuses(man)["calibration"] == "run" and _statuses(man)["triangulation"] == "run"
+    pts = pd.read_parquet(tmp_path / "dfpipe" / "points3d.parquet")
+    assert set(pts["trial"]) == {"renamed"}
+    toml.write_text(toml.read_text().replace('units = "mm"', 'units = "m"'))
+    man = run_trial(load_trial(tmp_path), REGISTRY, log=_quiet)
+    assert _statuses(man)["triangulation"] == "run"
+
+
+def test_a_failed_stage_removes_its_stale_outputs_and_those_after_it(tmp_path):
+    write_dlt_trial(tmp_path)
+    cfg = load_trial(tmp_path)
+    out = tmp_path / "dfpipe"
+    run_trial(cfg, REGISTRY, log=_quiet)
+    assert (out / "points3d.parquet").exists()
+
+    def broken(ctx):
+        raise TrialError(ctx.config.toml_path, "tracks", "made to fail")
+
+    registry = dict(REGISTRY)
+    registry["calibration"] = replace(REGISTRY["calibration"], compute=broken, version=99)
+    with pytest.raises(TrialError, match="made to fail"):
+        run_trial(cfg, registry, log=_quiet)
+    # calibration failed: its old table and the triangulation built on it are gone
+    assert not (out / "calibration.parquet").exists()
+    assert not (out / "points3d.parquet").exists()
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["failed"] == "calibration"
+    assert _statuses(man) == {"calibration": "failed"}
+    assert "made to fail" in man["stages"][0]["error"]
+    assert not list(out.glob(".*.tmp"))  # atomic_write's temporaries
+    # the next good run recomputes everything
+    man = run_trial(cfg, REGISTRY, log=_quiet)
+    assert _statuses(man)["calibration"] == "run" and _statuses(man)["triangulation"] == "run"
