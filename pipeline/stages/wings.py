@@ -212,6 +212,11 @@ def compute(ctx: Context) -> StageResult:
     com = body[["com_x", "com_y", "com_z"]].to_numpy(dtype=float)
     R_LB = pose_from_quaternion(body[["qw", "qx", "qy", "qz"]].to_numpy(dtype=float))
     pts = ctx.table("points3d.parquet")
+    if np.isfinite(R_LB).all(axis=(1, 2)).any() and not np.isfinite(com).any():
+        ctx.warn(
+            "no centre of mass (trial.toml has no [center_of_mass]): the body frame has no "
+            "origin, so hinges and wing angles are NaN; give the hangs or com_in_yframe"
+        )
 
     markers = {
         name: lab_to_body(_marker_array(pts, frames, _layout(wing)[0]), com, R_LB)

@@ -22,13 +22,17 @@ Tolerances and where they come from:
 
 from __future__ import annotations
 
+import json
+import re
 import shutil
 import tomllib
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
+from dfpipe.pipeline.cli import main
 from dfpipe.pipeline.config import load_trial
 from dfpipe.pipeline.runner import Stage, StageResult, Table, run_trial
 from dfpipe.pipeline.smoothing import lowess, window_samples
@@ -473,3 +477,18 @@ def test_dfpipe_run_two_marker_layout(tmp_path_factory):
         e = (m.pitch_deg - m.pitch_deg_true)[m.wing == name].to_numpy()
         assert abs(np.nanmean(e[down])) <= 4.0 and abs(np.nanmean(e[~down])) <= 4.0, name
         assert _rms(e) <= 1.25 * floor, name
+
+
+def test_without_a_centre_of_mass_the_wings_say_why_they_are_nan(tmp_path):
+    trial = tmp_path / "t"
+    shutil.copytree(Path(__file__).parents[2] / "data" / "sample_trial", trial)
+    toml = trial / "trial.toml"
+    # drop the [center_of_mass] table (up to the next table header)
+    toml.write_text(
+        re.sub(r"^\[center_of_mass\].*?(?=^\[)", "", toml.read_text(), flags=re.S | re.M)
+    )
+    assert main(["run", str(trial), "--quiet"]) == 0
+    wings = pd.read_parquet(trial / "dfpipe" / "wings.parquet")
+    assert wings["stroke_deg"].isna().all()
+    man = json.loads((trial / "dfpipe" / "manifest.json").read_text())
+    assert any("no centre of mass" in w for w in man["warnings"])
