@@ -44,6 +44,7 @@ __all__ = ["Smoothed", "lowess", "window_samples"]
 
 _DEG = 3
 _BLOCK = 32_768  # samples × series per block of lowess: the fits' temporaries stay in cache
+_DENSE = 0.9  # refit share above which a block is solved whole, not gathered
 _DIRECT_MAX = 9  # kernels up to this length are applied as shifted sums, not by FFT
 
 
@@ -216,7 +217,7 @@ def _fit_all(
             else:  # robustness weights differ from column to column
                 inv, uniq = np.arange(len(cols)), g[:, cols]
             Am = _correlate(uniq, kern)[:, rows]  # (7, F', unique columns)
-            if part[:, cols].mean() > 0.5:
+            if part[:, cols].mean() > _DENSE:
                 # Mostly refitted (robustness weights): solve the whole block in place
                 # rather than gather and scatter the samples.
                 Ab = Am if len(uniq) == len(cols) else Am[:, :, inv]
