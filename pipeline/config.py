@@ -1,12 +1,15 @@
 """trial.toml → one frozen, validated ``TrialConfig`` (trial-format.md is the contract).
 
-Every key is checked once, here: unknown keys, missing required ones, wrong types and
-paths that leave the trial folder raise ``TrialError`` naming trial.toml and the key.
-Nothing here reads the data files; ``validate.py`` checks those against the config.
+Every key is checked once, here: unknown keys, missing required ones, wrong types, paths
+that leave the trial folder, a point number given two roles (in the tracks, the anatomy file
+or the centre-of-mass file) and keys that contradict each other raise ``TrialError`` naming
+trial.toml and the key (or, for text that is not UTF-8 or not TOML, the line). Nothing here
+reads the data files; ``validate.py`` checks those against the config.
 """
 
 from __future__ import annotations
 
+import codecs
 import difflib
 import tomllib
 from collections.abc import Mapping
@@ -287,18 +290,48 @@ _TOP = (
 
 
 def load_trial(folder: str | Path) -> TrialConfig:
-    """Read and validate ``folder/trial.toml``."""
-    root = Path(folder).resolve()
+    """Read and validate ``folder/trial.toml``.
+
+    folder : the trial folder, or its ``trial.toml`` (which then stands for its folder).
+    The file must be UTF-8 (a byte-order mark is accepted) and valid TOML.
+    """
+    given = Path(folder)
+    if given.name == "trial.toml" and not given.is_dir():
+        given = given.parent
+    root = given.resolve()
     src = root / "trial.toml"
     if not root.is_dir():
+        if root.is_file():
+            raise TrialError(root, None, "not a trial folder: give the folder or its trial.toml")
         raise TrialError(root, None, "trial folder not found")
     try:
-        raw = tomllib.loads(src.read_text())
+        data = src.read_bytes()
     except FileNotFoundError as exc:
         raise TrialError(src, None, "file not found: a trial folder needs a trial.toml") from exc
+    except OSError as exc:
+        raise TrialError(src, None, f"cannot read: {exc}") from exc
+    try:
+        raw = tomllib.loads(_utf8(src, data))
     except tomllib.TOMLDecodeError as exc:
         raise TrialError(src, None, f"not valid TOML: {exc}") from exc
     return parse_trial(raw, root, src)
+
+
+def _utf8(src: Path, data: bytes) -> str:
+    """The text of trial.toml: UTF-8, a leading byte-order mark dropped (tomllib refuses it)."""
+    if data.startswith(codecs.BOM_UTF8):
+        data = data[len(codecs.BOM_UTF8) :]
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        col = exc.start - (data.rfind(b"\n", 0, exc.start) + 1) + 1
+        raise TrialError(
+            src,
+            f"line {line}",
+            f"not UTF-8 text (byte 0x{data[exc.start]:02x} at byte {col} of the line); "
+            "save trial.toml as UTF-8",
+        ) from exc
 
 
 def parse_trial(raw: dict, root: Path, src: Path) -> TrialConfig:
@@ -378,21 +411,19 @@ def parse_trial(raw: dict, root: Path, src: Path) -> TrialConfig:
         }
 
     is3d = kw.get("tracks_3d", False)
+    # A 2D anatomy or hang file is triangulated through the trial's calibration.
+    has_rig = "calibration" in kw
     if top.has("anatomy"):
-        an = _Section(
-            src,
-            "anatomy",
-            raw["anatomy"],
-            ("file", "file3d", "yframe", "front_left", "front_right", "rear"),
-        )
-        f_key = _file_key(an, is3d)
-        kw["anatomy"] = AnatomyConfig(
-            file=an.path(f_key, root, required=True),
-            is_3d=f_key == "file3d",
-            yframe=an.points("yframe", 3, required=True),
-            front_left=an.integer("front_left", required=True, minimum=1),
-            front_right=an.integer("front_right", required=True, minimum=1),
-            rear=an.integer("rear", required=True, minimum=1),
+        kw["anatomy"] = _anatomy(
+            _Section(
+                src,
+                "anatomy",
+                raw["anatomy"],
+                ("file", "file3d", "yframe", "front_left", "front_right", "rear"),
+            ),
+            root,
+            is3d,
+            has_rig,
         )
     if top.has("center_of_mass"):
         kw["center_of_mass"] = _com(
@@ -404,6 +435,7 @@ def parse_trial(raw: dict, root: Path, src: Path) -> TrialConfig:
             ),
             root,
             is3d,
+            has_rig,
         )
 
     if top.has("smoothing"):
@@ -426,14 +458,35 @@ def parse_trial(raw: dict, root: Path, src: Path) -> TrialConfig:
     return cfg
 
 
-def _file_key(sec: _Section, tracks_3d: bool) -> str:
+def _file_key(sec: _Section, tracks_3d: bool, has_rig: bool) -> str:
+    """``file`` (2D, triangulated through the calibration) or ``file3d`` (lab points)."""
     if sec.has("file") and sec.has("file3d"):
         raise sec.err("file", "give one of file or file3d, not both")
     if sec.has("file3d"):
         return "file3d"
-    if sec.has("file"):
-        return "file"
-    raise sec.err("file3d" if tracks_3d else "file", "required key is missing")
+    if not sec.has("file"):
+        raise sec.err("file3d" if tracks_3d else "file", "required key is missing")
+    if not has_rig:
+        if tracks_3d:
+            raise sec.err(
+                "file",
+                "with 3D tracks ([tracks] file3d) give this file as file3d "
+                "(columns pt1_X,pt1_Y,pt1_Z,…); a 2D file needs [cameras] and [calibration]",
+            )
+        raise sec.err("file", "a 2D point file needs [cameras] and [calibration] (or give file3d)")
+    return "file"
+
+
+def _distinct(src: Path, roles: list[tuple[str, str, int]]) -> None:
+    """Each point number has one role. roles: (key, role, point), in the order written."""
+    seen: dict[int, tuple[str, str]] = {}
+    for key, role, p in roles:
+        if p in seen:
+            first_key, first_role = seen[p]
+            if first_key == key:
+                raise TrialError(src, key, f"point {p} is listed twice")
+            raise TrialError(src, key, f"point {p} is already used by {first_role}")
+        seen[p] = (key, role)
 
 
 def _cameras(sec: _Section) -> CamerasConfig:
@@ -450,7 +503,7 @@ def _cameras(sec: _Section) -> CamerasConfig:
             and all(
                 isinstance(s, list)
                 and len(s) == 2
-                and all(isinstance(x, int) and not isinstance(x, bool) and x > 0 for x in s)
+                and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in s)
                 for s in sizes
             )
         )
@@ -460,6 +513,13 @@ def _cameras(sec: _Section) -> CamerasConfig:
                 f"must be one [width, height] pair of positive integers per camera "
                 f"({len(names)} cameras), got {sizes!r}",
             )
+        # Whole pixels; 1024.0 (as some tools write it) is 1024.
+        for name, s in zip(names, sizes, strict=True):
+            if not all(x > 0 and float(x).is_integer() for x in s):
+                raise sec.err(
+                    "image_size",
+                    f"camera {name}: width and height must be positive whole pixels, got {s!r}",
+                )
         sizes = tuple((int(w), int(h)) for w, h in sizes)
     return CamerasConfig(tuple(names), sec.string("origin", "bottom-left", choices=ORIGINS), sizes)
 
@@ -504,6 +564,23 @@ def _calibration(sec: _Section, root: Path, cams: CamerasConfig | None) -> Calib
     return CalibrationConfig(**kw)
 
 
+def _anatomy(sec: _Section, root: Path, tracks_3d: bool, has_rig: bool) -> AnatomyConfig:
+    f_key = _file_key(sec, tracks_3d, has_rig)
+    an = AnatomyConfig(
+        file=sec.path(f_key, root, required=True),
+        is_3d=f_key == "file3d",
+        yframe=sec.points("yframe", 3, required=True),
+        front_left=sec.integer("front_left", required=True, minimum=1),
+        front_right=sec.integer("front_right", required=True, minimum=1),
+        rear=sec.integer("rear", required=True, minimum=1),
+    )
+    roles = [("[anatomy] yframe", "[anatomy] yframe", p) for p in an.yframe]
+    for key in ("front_left", "front_right", "rear"):
+        roles.append((f"[anatomy] {key}", f"[anatomy] {key}", getattr(an, key)))
+    _distinct(sec.src, roles)
+    return an
+
+
 def _wing(sec: _Section, name: str) -> WingConfig:
     span = sec.points("span", 2)
     stations = {st: sec.points(st, 3) for st in STATIONS if sec.has(st)}
@@ -514,11 +591,17 @@ def _wing(sec: _Section, name: str) -> WingConfig:
     return WingConfig(name, stations, span)
 
 
-def _com(sec: _Section, root: Path, tracks_3d: bool) -> ComConfig:
+def _com(sec: _Section, root: Path, tracks_3d: bool, has_rig: bool) -> ComConfig:
+    """Hangs in a point file, or ``com_in_yframe``: either, not both (nor parts of both)."""
     civ = sec.get("com_in_yframe")
     if civ is not None:
-        if sec.has("hangs"):
-            raise sec.err("com_in_yframe", "give either hangs or com_in_yframe, not both")
+        for key in ("hangs", "file", "file3d", "yframe"):
+            if sec.has(key):
+                raise sec.err(
+                    "com_in_yframe",
+                    f"given together with {key}: give either com_in_yframe, or a file with "
+                    "its yframe and hangs, not both",
+                )
         if not (
             isinstance(civ, list)
             and len(civ) == 3
@@ -539,25 +622,29 @@ def _com(sec: _Section, root: Path, tracks_3d: bool) -> ComConfig:
         if vertex > 3:
             raise hs.err("hang_from", f"must be a y-frame vertex 1, 2 or 3, got {vertex}")
         hangs.append(Hang(fr, vertex))
-    f_key = _file_key(sec, tracks_3d)
+    f_key = _file_key(sec, tracks_3d, has_rig)
+    yframe = sec.points("yframe", 3) or (1, 2, 3)
+    _distinct(sec.src, [("[center_of_mass] yframe", "[center_of_mass] yframe", p) for p in yframe])
     return ComConfig(
         file=sec.path(f_key, root, required=True),
         is_3d=f_key == "file3d",
-        yframe=sec.points("yframe", 3) or (1, 2, 3),
+        yframe=yframe,
         hangs=tuple(hangs),
     )
 
 
 def _check_point_numbers(cfg: TrialConfig, src: Path) -> None:
-    """A tracks point may belong to one role only (y-frame vertex or one wing marker)."""
-    seen: dict[int, str] = {}
-    keys = [("[markers] yframe", p) for p in cfg.yframe]
+    """A tracks point may belong to one role only (a y-frame vertex or one wing marker).
+
+    Walks the lists as written (not ``marker_names``, whose dict merges repeats), so a point
+    repeated inside a station or across the stations of one wing is caught too.
+    """
+    roles = [("[markers] yframe", "[markers] yframe", p) for p in cfg.yframe]
     for w, wing in cfg.wings.items():
-        for p in wing.marker_names():
-            keys.append((f"[wings.{w}]", p))
-    for key, p in keys:
-        if p in seen and seen[p] != key:
-            raise TrialError(src, key, f"point {p} is already used by {seen[p]}")
-        if p in seen:
-            raise TrialError(src, key, f"point {p} is listed twice")
-        seen[p] = key
+        if wing.span is not None:
+            for p, end in zip(wing.span, ("inner", "outer"), strict=True):
+                roles.append((f"[wings.{w}] span", f"[wings.{w}] span {end}", p))
+        for st, pts in wing.stations.items():
+            for p, role in zip(pts, ("LE", "C", "TE"), strict=True):
+                roles.append((f"[wings.{w}] {st}", f"[wings.{w}] {st} {role}", p))
+    _distinct(src, roles)

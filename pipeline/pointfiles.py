@@ -1,17 +1,40 @@
 """Readers and writers for the point files of a trial (the only CSV code in dfpipe).
 
-- 2D "xypts" files (DLTdv layout): one row per frame, columns ``<pt>_cam<c>_<X|Y>``, with
-  ``<pt>`` either ``pt<N>`` (DLTdv 5–8) or a point name (DLTdv 8.4 names its points and may
-  write ``_U``/``_V`` for the two pixel coordinates). Points are numbered 1… in the order of
-  their first column. Missing values are empty cells or NaN.
-- 3D track files: columns ``<pt>_X, <pt>_Y, <pt>_Z`` per point (lab frame, z up).
-- DLT coefficient files: no header, 11 rows × C columns (comma or white space).
+- 2D "xypts" files (DLTdv layout): one header row, then one row per frame, columns
+  ``<pt>_cam<c>_<X|Y>``, with ``<pt>`` either ``pt<N>`` (DLTdv 5–8) or a point name (DLTdv 8.4
+  names its points and may write ``_U``/``_V`` for the two pixel coordinates). Points are
+  numbered 1… in the order of their first column. A camera sees a point with both pixel
+  coordinates or neither: one of the pair missing is an error.
+- 3D track files: columns ``<pt>_X, <pt>_Y, <pt>_Z`` per point (lab frame, z up); a point has
+  all three coordinates or none.
+- Control-point files: header ``X,Y,Z,cam1_X,cam1_Y,…``; every row needs its lab X, Y, Z; pixel
+  pairs as in xypts files.
+- DLT coefficient files: no header, 11 rows × C columns (comma or white space); blank lines are
+  skipped; every cell must be a finite number.
+
+Text: UTF-8, with or without a byte-order mark (Excel's "CSV UTF-8"); any line ending. Anything
+else is an error naming the line and byte offset.
+
+Rows (point files): line 1 is the header and every following line is one row, with exactly as
+many fields as the header; row r (from 1) is line r + 1. Empty lines at the end of the file are
+ignored; an empty line before the last row is an error (a frame where nothing was seen is a row
+of empty cells, ``,,…``), as is a short or long row. Messages name both, "line 11 (row 10)":
+the frame of a tracks row is ``first_frame + row − 1``, which the caller knows.
+
+Cells: missing is empty, ``NaN`` or ``NA`` in any case, also ``-nan``/``+nan`` (C's printf),
+with white space around it, quoted or not. Anything else must be a decimal number (``1.5``,
+``-2e3``) with |value| ≤ 1e9: px, mm or m, that is beyond any image or arena, so an overflow
+or a sentinel rather than a coordinate. ``inf``, larger values and text are errors naming the
+line and the column (from 1).
 
 Arrays: 2D points (F, P, C, 2) in px, 3D points (F, P, 3) in the trial's unit.
 """
 
 from __future__ import annotations
 
+import codecs
+import csv
+import io
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,8 +58,13 @@ __all__ = [
     "write_xyz",
 ]
 
+_BOUND = "1e9"  # the largest |value| in a point file (px, mm or m), see the module docstring
+
 _XY_RE = re.compile(r"^(?P<pt>.+)_cam(?P<cam>\d+)_(?P<ax>[XYUV])$", re.IGNORECASE)
 _XYZ_RE = re.compile(r"^(?P<pt>.+)_(?P<ax>[XYZ])$", re.IGNORECASE)
+_MISSING = frozenset({"", "nan", "-nan", "+nan", "na"})  # compared stripped and lower-cased
+_LINE_BREAK = re.compile(rb"\r\n|\r|\n")
+_PIXEL_PAIR = "a camera sees a point with both pixel coordinates or neither"
 
 
 @dataclass(frozen=True)
@@ -56,18 +84,194 @@ class PointTable:
         return self.data.shape[1]
 
 
-def _read_header(path: Path) -> list[str]:
+@dataclass(frozen=True)
+class _Csv:
+    """A point file split into cells: header, R data rows of len(cols) cells, their file lines."""
+
+    path: Path
+    cols: list[str]
+    rows: list[list[str]]
+    lines: list[int]
+
+    def where(self, r: int, j: int | None = None) -> str:
+        """``line 11 (row 10), column 3 'pt1_cam2_X'`` for data row index r (from 0), column j."""
+        at = f"line {self.lines[r]} (row {r + 1})"
+        return at if j is None else f"{at}, column {j + 1} {self.cols[j]!r}"
+
+
+def _read_text(path: Path) -> str:
+    """The text of a file in UTF-8 (a byte-order mark is dropped), else a TrialError."""
     try:
-        with open(path, newline="") as fh:
-            first = fh.readline()
+        raw = path.read_bytes()
     except FileNotFoundError as exc:
         raise TrialError(path, None, "file not found") from exc
     except OSError as exc:
         raise TrialError(path, None, f"cannot read: {exc}") from exc
-    cols = [c.strip().strip('"') for c in first.rstrip("\r\n").split(",")]
-    if not first.strip() or cols == [""]:
-        raise TrialError(path, "header", "empty file: expected a header row")
-    return cols
+    try:
+        return raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        # exc.start counts from after the BOM that utf-8-sig removed
+        at = exc.start + (len(codecs.BOM_UTF8) if raw.startswith(codecs.BOM_UTF8) else 0)
+        line = len(_LINE_BREAK.findall(raw, 0, at)) + 1
+        raise TrialError(
+            path,
+            f"line {line}",
+            f"not UTF-8 text (byte 0x{raw[at]:02x} at offset {at}); save it as UTF-8, "
+            'e.g. Excel\'s "CSV UTF-8"',
+        ) from exc
+
+
+def _blank(record: list[str]) -> bool:
+    return len(record) <= 1 and not "".join(record).strip()
+
+
+def _read_csv(path: Path, header_only: bool = False) -> _Csv:
+    """Split a point file into header and rows; TrialError for a row of the wrong length."""
+    text = _read_text(path)
+    reader = csv.reader(io.StringIO(text, newline=""))
+    records: list[tuple[int, list[str]]] = []  # (first line, fields)
+    end = 0
+    try:
+        for record in reader:
+            records.append((end + 1, record))
+            end = reader.line_num
+            if header_only:
+                break
+    except csv.Error as exc:
+        raise TrialError(path, f"line {end + 1}", f"not a CSV row: {exc}") from exc
+    if not records or _blank(records[0][1]):
+        if not text.strip():
+            raise TrialError(path, "header", "empty file: expected a header row")
+        raise TrialError(path, "line 1", "empty line: expected the header row")
+    cols = [c.strip().strip('"') for c in records[0][1]]
+    while _blank(records[-1][1]):  # empty lines at the end are fine
+        records.pop()
+    data = records[1:]
+    for r, (line, record) in enumerate(data):
+        where = f"line {line} (row {r + 1})"
+        if _blank(record):
+            raise TrialError(
+                path,
+                where,
+                "empty line before the last row: every row has one field per header column "
+                "(a row of empty cells, ',,…', for a frame where nothing was seen)",
+            )
+        if len(record) != len(cols):
+            hint = " (a truncated row?)" if len(record) < len(cols) else ""
+            raise TrialError(
+                path,
+                where,
+                f"{len(record)} fields, expected {len(cols)}, one per header column{hint}",
+            )
+    return _Csv(path, cols, [rec for _, rec in data], [line for line, _ in data])
+
+
+# The missing-value spellings the C parser is told about (the careful path accepts any case)
+_NA_FAST = ["", "NaN", "nan", "NAN", "NA", "na", "-nan", "+nan", "-NaN", "+NaN"]
+# Any other character in the rows (quotes, other letters) sends a file to the careful path:
+# the C parser would read "TRUE" as 1.
+_NOT_NUMERIC = re.compile(r"[^0-9eE.,+\-\s nNaA]")
+
+
+def _fast_values(text: str) -> tuple[list[str], np.ndarray] | None:
+    """Header and (R, K) values of a clean point file by pandas' C parser, else None.
+
+    Clean: no quotes, every row with as many fields as the header, every cell a number
+    within the bound or a common missing spelling. The C parser reads such a file several
+    times faster than the careful path (``_read_csv`` + ``_numbers``), which decides, and
+    words the error, for anything else: None sends the caller there.
+    """
+    body = text[text.find("\n") + 1 :]
+    if _NOT_NUMERIC.search(body):  # quotes, letters of words like TRUE: the careful path
+        return None
+    lines = text.splitlines()
+    while lines and not lines[-1].strip():
+        lines.pop()
+    n = lines[0].count(",") if lines else 0
+    if len(lines) < 2 or n == 0 or any(line.count(",") != n for line in lines[1:]):
+        return None  # short, long or empty rows: the careful path names the line
+    try:
+        df = pd.read_csv(
+            io.StringIO(text),
+            header=0,
+            dtype=np.float64,
+            engine="c",
+            na_values=_NA_FAST,
+            keep_default_na=False,
+        )
+    except (ValueError, pd.errors.ParserError):
+        return None  # a cell that is not a number, or another spelling: the careful path
+    values = df.to_numpy(dtype=float)
+    if values.shape != (len(lines) - 1, n + 1) or (np.abs(values) > float(_BOUND)).any():
+        return None
+    return [c.strip() for c in lines[0].split(",")], values
+
+
+def _load(path: Path) -> tuple[_Csv | Path, list[str], np.ndarray]:
+    """(split file or its path, header, (R, K) values) of a point file; TrialError if bad.
+
+    The split file comes back only from the careful path; where the fast one sufficed, the
+    path stands in for it (``_check_whole`` splits the file only to word an error).
+    """
+    fast = _fast_values(_read_text(path))
+    if fast is not None:
+        return path, fast[0], fast[1]
+    t = _read_csv(path)
+    return t, t.cols, _numbers(t)
+
+
+def _parse(cells: pd.Series) -> tuple[np.ndarray, np.ndarray]:
+    """Cell texts → (values, missing): values NaN where missing or not a number."""
+    values = pd.to_numeric(cells, errors="coerce").to_numpy(dtype=float, copy=True)
+    missing = np.zeros(len(values), dtype=bool)
+    nan = np.flatnonzero(np.isnan(values))
+    if nan.size:  # missing spellings, and numbers in stray quotes or white space
+        norm = cells.iloc[nan].str.strip().str.strip('"').str.strip()
+        missing[nan] = norm.str.lower().isin(_MISSING).to_numpy()
+        values[nan] = pd.to_numeric(norm, errors="coerce").to_numpy(dtype=float)
+    values[missing] = np.nan
+    return values, missing
+
+
+def _numbers(t: _Csv) -> np.ndarray:
+    """The cells of a point file → (R, K) floats, NaN where missing; TrialError at a bad cell."""
+    K = len(t.cols)
+    if not t.rows:
+        return np.empty((0, K))
+    cells = pd.Series(np.asarray(t.rows, dtype=object).ravel(), dtype=object)
+    values, missing = _parse(cells)
+    bad = ~missing & ~(np.abs(values) <= float(_BOUND))  # text, inf, or absurd
+    if bad.any():
+        r, j = divmod(int(np.flatnonzero(bad)[0]), K)
+        text = t.rows[r][j]
+        if np.isnan(values[r * K + j]):
+            msg = f"not a number: {text!r} (missing is empty, NaN or NA)"
+        else:
+            msg = f"not a finite coordinate of plausible size (|value| ≤ {_BOUND}): {text!r}"
+        raise TrialError(t.path, t.where(r, j), msg)
+    return values.reshape(-1, K)
+
+
+def _check_whole(t: _Csv | Path, values: np.ndarray, index: np.ndarray, rule: str) -> None:
+    """TrialError where a point has some but not all of its coordinates.
+
+    t: the split file, or its path (split here only to word the error); values: (R, K)
+    cells; index: (..., n) the columns of one point's n coordinates.
+    """
+    if not len(values):
+        return
+    seen = ~np.isnan(values[:, index])  # (R, ..., n)
+    partial = (seen.any(axis=-1) & ~seen.all(axis=-1)).reshape(len(values), -1)
+    if not partial.any():
+        return
+    if isinstance(t, Path):
+        t = _read_csv(t)
+    r = int(np.flatnonzero(partial.any(axis=1))[0])
+    groups = index.reshape(-1, index.shape[-1])[partial[r]]  # the partial points of row r
+    j = min(int(c) for c in groups.ravel() if np.isnan(values[r, c]))
+    group = next(g for g in groups if j in g)
+    have = ", ".join(f"{t.cols[c]} = {t.rows[r][c].strip()}" for c in group if c != j)
+    raise TrialError(t.path, t.where(r, j), f"missing, but {have}: {rule}")
 
 
 def _layout_2d(path: Path, cols: list[str], n_cameras: int) -> tuple[list[str], np.ndarray]:
@@ -112,41 +316,8 @@ def _layout_2d(path: Path, cols: list[str], n_cameras: int) -> tuple[list[str], 
     return names, index
 
 
-def _read_numbers(path: Path, cols: list[str]) -> np.ndarray:
-    try:
-        df = pd.read_csv(path, header=0, names=cols, dtype=str, keep_default_na=False)
-    except (pd.errors.ParserError, ValueError) as exc:
-        raise TrialError(path, None, f"not a CSV table with {len(cols)} columns: {exc}") from exc
-    values = df.apply(pd.to_numeric, errors="coerce").to_numpy(dtype=float)
-    raw = df.to_numpy()
-    blank = np.isin(np.char.strip(raw.astype(str)), ["", "NaN", "nan", "NA"])
-    bad = np.isnan(values) & ~blank
-    if bad.any():
-        r, c = np.argwhere(bad)[0]
-        raise TrialError(path, f"row {r + 2}, column {cols[c]!r}", f"not a number: {raw[r, c]!r}")
-    return values
-
-
-def read_xypts_header(path: str | Path, n_cameras: int) -> tuple[str, ...]:
-    """Point names of an xypts file, checking its header against the camera count."""
-    path = Path(path)
-    names, _ = _layout_2d(path, _read_header(path), n_cameras)
-    return tuple(names)
-
-
-def read_xypts(path: str | Path, n_cameras: int) -> PointTable:
-    """Read a DLTdv xypts file → PointTable with data (F, P, C, 2), NaN where missing."""
-    path = Path(path)
-    cols = _read_header(path)
-    names, index = _layout_2d(path, cols, n_cameras)
-    values = _read_numbers(path, cols)
-    return PointTable(path, values[:, index], tuple(names))
-
-
-def read_xyz(path: str | Path) -> PointTable:
-    """Read a 3D track file (``pt1_X,pt1_Y,pt1_Z,…``) → PointTable with data (F, P, 3)."""
-    path = Path(path)
-    cols = _read_header(path)
+def _layout_3d(path: Path, cols: list[str]) -> tuple[list[str], np.ndarray]:
+    """Map header columns to (point, axis) → column index; names in first-seen order."""
     names: list[str] = []
     entries = []
     for j, col in enumerate(cols):
@@ -168,32 +339,71 @@ def read_xyz(path: str | Path) -> PointTable:
     if (index < 0).any():
         p, a = np.argwhere(index < 0)[0]
         raise TrialError(path, "header", f"no column for {names[p]}_{'XYZ'[a]}")
-    values = _read_numbers(path, cols)
+    return names, index
+
+
+def read_xypts_header(path: str | Path, n_cameras: int) -> tuple[str, ...]:
+    """Point names of an xypts file, checking its header against the camera count."""
+    path = Path(path)
+    names, _ = _layout_2d(path, _read_csv(path, header_only=True).cols, n_cameras)
+    return tuple(names)
+
+
+def read_xypts(path: str | Path, n_cameras: int) -> PointTable:
+    """Read a DLTdv xypts file → PointTable with data (F, P, C, 2), NaN where missing."""
+    path = Path(path)
+    t, cols, values = _load(path)
+    names, index = _layout_2d(path, cols, n_cameras)
+    _check_whole(t, values, index, _PIXEL_PAIR)
+    return PointTable(path, values[:, index], tuple(names))
+
+
+def read_xyz(path: str | Path) -> PointTable:
+    """Read a 3D track file (``pt1_X,pt1_Y,pt1_Z,…``) → PointTable with data (F, P, 3)."""
+    path = Path(path)
+    t, cols, values = _load(path)
+    names, index = _layout_3d(path, cols)
+    _check_whole(t, values, index, "a 3D point has all of X, Y and Z or none")
     return PointTable(path, values[:, index], tuple(names))
 
 
 def read_dlt(path: str | Path, n_cameras: int | None = None) -> np.ndarray:
     """Read DLT coefficients (11 rows × C columns, no header) → array (C, 11)."""
     path = Path(path)
-    try:
-        text = path.read_text()
-    except FileNotFoundError as exc:
-        raise TrialError(path, None, "file not found") from exc
-    rows = [r for r in (line.replace(",", " ").split() for line in text.splitlines()) if r]
-    try:
-        arr = np.array([[float(x) for x in r] for r in rows])
-    except ValueError as exc:
-        raise TrialError(path, None, f"DLT coefficients must be numbers: {exc}") from exc
-    if arr.ndim != 2 or arr.shape[0] != 11:
+    rows: list[np.ndarray] = []
+    first = 0  # the line of the first row
+    for n, line in enumerate(io.StringIO(_read_text(path), newline=None), start=1):
+        if not line.strip():
+            continue
+        cells = [c.strip() for c in line.split(",")] if "," in line else line.split()
+        values, missing = _parse(pd.Series(cells, dtype=object))
+        for j, cell in enumerate(cells):
+            where = f"line {n}, column {j + 1}"
+            if not cell:
+                raise TrialError(path, where, "empty cell: expected a DLT coefficient")
+            if np.isnan(values[j]) and not missing[j]:
+                hint = " (a DLT file has no header row)" if not rows else ""
+                raise TrialError(path, where, f"not a number: {cell!r}{hint}")
+            if not np.isfinite(values[j]):
+                raise TrialError(path, where, f"DLT coefficients must be finite, got {cell!r}")
+        if rows and len(cells) != len(rows[0]):
+            raise TrialError(
+                path,
+                f"line {n}",
+                f"{len(cells)} values, expected {len(rows[0])} (one per camera, as on "
+                f"line {first})",
+            )
+        rows.append(values)
+        first = first or n
+    if len(rows) != 11:
         raise TrialError(
             path, None, f"expected 11 rows (L1…L11) × one column per camera, got {len(rows)} rows"
         )
+    arr = np.array(rows)
     if n_cameras is not None and arr.shape[1] != n_cameras:
         raise TrialError(
             path, None, f"{arr.shape[1]} columns of coefficients for {n_cameras} cameras"
         )
-    if not np.isfinite(arr).all():
-        raise TrialError(path, None, "DLT coefficients must be finite")
     return arr.T.copy()
 
 
@@ -250,10 +460,11 @@ def read_control(path: str | Path, n_cameras: int) -> tuple[np.ndarray, np.ndarr
     """Read a control-point file (header ``X,Y,Z,cam1_X,cam1_Y,…``).
 
     Returns X (N, 3) in the trial unit and uv (N, C, 2) in px, NaN where a camera misses
-    a point.
+    a point. Every row needs all of X, Y, Z.
     """
     path = Path(path)
-    cols = _read_header(path)
+    t = _read_csv(path)
+    cols = t.cols
     want = ["X", "Y", "Z"] + [f"cam{c + 1}_{ax}" for c in range(n_cameras) for ax in "XY"]
     if [c.upper() for c in cols] != [w.upper() for w in want]:
         raise TrialError(
@@ -262,5 +473,14 @@ def read_control(path: str | Path, n_cameras: int) -> tuple[np.ndarray, np.ndarr
             f"expected {len(want)} columns {','.join(want[:5])},… for {n_cameras} cameras, "
             f"got {len(cols)}: {','.join(cols[:6])}{',…' if len(cols) > 6 else ''}",
         )
-    values = _read_numbers(path, cols)
+    values = _numbers(t)
+    no_lab = np.isnan(values[:, :3])
+    if no_lab.any():
+        r, j = np.argwhere(no_lab)[0]
+        raise TrialError(
+            path,
+            t.where(int(r), int(j)),
+            "missing: a control point needs its lab X, Y and Z (drop the row if unknown)",
+        )
+    _check_whole(t, values, 3 + np.arange(2 * n_cameras).reshape(n_cameras, 2), _PIXEL_PAIR)
     return values[:, :3], values[:, 3:].reshape(len(values), n_cameras, 2)

@@ -1,32 +1,63 @@
 """Check a trial's data files against its trial.toml, without computing anything.
 
-Reads headers (and row counts where a key refers to rows), so that a run fails before any
-stage writes output: missing files, a column count that does not fit the cameras, point
-numbers beyond a file's points, hang frames beyond a file's rows.
+Every point file the trial names is read in full, by the readers the stages use
+(``pointfiles``), so that a run fails before any stage writes output:
+
+- a missing file, a header that does not fit the cameras, a cell that is not a number;
+- point numbers beyond a file's points, hang rows beyond the centre-of-mass file's rows;
+- a file with a header and no data rows; tracks with fewer frames than the stages that will
+  run need (``MIN_FRAMES``; ``MIN_BODY_FRAMES`` when the body stage runs);
+- axis points, an anatomy file or a hang whose rows never show the points they are read
+  for. A point is shown in a row when it is finite (3D files) or seen by two or more cameras
+  (2D files, as triangulation needs).
+
+A smoothing window longer than the trial is a note, not an error: the smoother clamps the
+window to the trial (each fit then spans it all).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+
 from .config import TrialConfig
 from .errors import TrialError
-from .pointfiles import read_control, read_dlt, read_xypts_header, read_xyz
+from .pointfiles import PointTable, read_control, read_dlt, read_xypts, read_xyz
+from .smoothing import window_samples
 
-__all__ = ["validate_trial"]
+__all__ = ["MIN_BODY_FRAMES", "MIN_FRAMES", "validate_trial"]
+
+MIN_FRAMES = 2
+"""Fewest tracks frames of any trial with tracks."""
+
+MIN_BODY_FRAMES = window_samples(0.0, 1.0, 1.0)
+"""Fewest tracks frames when the body stage runs: the smallest LOWESS window (7 samples)."""
 
 
-def _row_count(path: Path) -> int:
-    with open(path, "rb") as fh:
-        return max(sum(1 for line in fh if line.strip()) - 1, 0)
-
-
-def _n_points(cfg: TrialConfig, path: Path, is_3d: bool) -> int:
+def _read(cfg: TrialConfig, path: Path, is_3d: bool) -> PointTable:
+    """The whole point file; a file with a header and no data rows is an error."""
     if is_3d:
-        return len(read_xyz(path).names)
-    if cfg.cameras is None:
-        raise TrialError(cfg.toml_path, "[cameras] names", f"required to read {cfg.rel(path)}")
-    return len(read_xypts_header(path, cfg.cameras.n))
+        tab = read_xyz(path)
+    else:
+        if cfg.cameras is None:  # config.py refuses this; kept for hand-built configs
+            raise TrialError(cfg.toml_path, "[cameras] names", f"required to read {cfg.rel(path)}")
+        tab = read_xypts(path, cfg.cameras.n)
+    if tab.n_frames == 0:
+        raise TrialError(path, None, "no frames: a header and no data rows")
+    return tab
+
+
+def _shown(tab: PointTable, is_3d: bool) -> np.ndarray:
+    """(F, P) bool: the point is finite (3D), or seen by 2+ cameras with both coordinates."""
+    if is_3d:
+        return np.isfinite(tab.data).all(axis=-1)
+    return np.isfinite(tab.data).all(axis=-1).sum(axis=-1) >= 2
+
+
+def _rows(a: int, b: int) -> str:
+    """1-based inclusive file rows a…b as text."""
+    return f"row {a}" if a == b else f"rows {a}–{b}"
 
 
 def _check_numbers(cfg: TrialConfig, key: str, points: tuple[int, ...], n: int, path: Path):
@@ -37,8 +68,66 @@ def _check_numbers(cfg: TrialConfig, key: str, points: tuple[int, ...], n: int, 
             )
 
 
+def _check_shown(
+    path: Path, shown: np.ndarray, roles: list[tuple[str, int]], first_row: int, what: str
+) -> None:
+    """Some row of ``shown`` (F, P) must show every role's point at once.
+
+    roles : (key, point) pairs; first_row : the file row of shown[0]; what : for the message.
+    """
+    rows = _rows(first_row, first_row + len(shown) - 1)
+    cols = shown[:, [p - 1 for _, p in roles]]
+    for j, (key, p) in enumerate(roles):
+        if not cols[:, j].any():
+            raise TrialError(
+                path,
+                rows,
+                f"{key} point {p} is missing (NaN, or seen by fewer than 2 cameras) in every "
+                f"row; {what}",
+            )
+    if not cols.all(axis=1).any():
+        listed = ", ".join(str(p) for _, p in roles)
+        raise TrialError(path, rows, f"no row shows points {listed} together; {what}")
+
+
+def _tracks_frames(cfg: TrialConfig, n: int) -> None:
+    """Tracks with fewer frames than the stages that will run need."""
+    # The body stage runs when the trial has a y-frame and an [anatomy] (stages/body.py);
+    # the wings stage needs the body.
+    body = bool(cfg.yframe) and cfg.anatomy is not None
+    need, who = (MIN_BODY_FRAMES, "the body stage") if body else (MIN_FRAMES, "dfpipe")
+    if n < need:
+        raise TrialError(
+            cfg.tracks,
+            None,
+            f"{n} frame{'s' if n != 1 else ''}, {who} needs at least {need}",
+        )
+
+
+def _window_notes(cfg: TrialConfig, n: int) -> list[str]:
+    """A note per smoothing window longer than the trial (known only with wingbeat_hz)."""
+    if cfg.wingbeat_hz is None or not cfg.yframe or cfg.anatomy is None:
+        return []
+    notes = []
+    windows = [("body_window", cfg.body_window)]
+    if cfg.wings:
+        windows.append(("wing_window", cfg.wing_window))
+    for key, wingbeats in windows:
+        w = window_samples(wingbeats, cfg.fps, cfg.wingbeat_hz)
+        if w > n:
+            notes.append(
+                f"note: [smoothing] {key} = {wingbeats:g} wingbeats is {w} samples "
+                f"({cfg.fps:g} fps, {cfg.wingbeat_hz:g} Hz), longer than the trial's {n} "
+                f"frames: each fit spans the whole trial ({n if n % 2 else n - 1} samples)"
+            )
+    return notes
+
+
 def validate_trial(cfg: TrialConfig) -> list[str]:
-    """Raise ``TrialError`` for the first problem found; return notes for the user."""
+    """Raise ``TrialError`` for the first problem found; return notes for the user.
+
+    Reads every data file of the trial in full (the sample trial's in ≈ 0.15 s).
+    """
     notes: list[str] = []
     cal = cfg.calibration
     if cal is not None:
@@ -47,6 +136,8 @@ def validate_trial(cfg: TrialConfig) -> list[str]:
             read_dlt(cal.dlt, C)
         if cal.control is not None:
             X, _ = read_control(cal.control, C)
+            if len(X) == 0:
+                raise TrialError(cal.control, None, "no control points: a header and no rows")
             notes.append(f"control: {len(X)} points")
         for key, path, want in (
             ("wand", cal.wand, 2),
@@ -56,41 +147,69 @@ def validate_trial(cfg: TrialConfig) -> list[str]:
         ):
             if path is None:
                 continue
-            names = read_xypts_header(path, C)
-            if want is not None and len(names) != want:
+            tab = _read(cfg, path, is_3d=False)
+            if want is not None and tab.n_points != want:
                 raise TrialError(
-                    path, "header", f"[calibration] {key}: expected {want} points, got {len(names)}"
+                    path,
+                    "header",
+                    f"[calibration] {key}: expected {want} points, got {tab.n_points}",
                 )
-            if want is None and len(names) < 2:
+            if want is None and tab.n_points < 2:
                 raise TrialError(path, "header", "a plumb line needs 2 or more points")
+            if key == "axes":
+                roles = [
+                    (f"[calibration] axes {r}", p + 1) for p, r in enumerate(("origin", "+x", "+y"))
+                ]
+                _check_shown(path, _shown(tab, False), roles, 1, "the lab frame needs all three")
         notes.append(f"calibration: from {cal.source}, {C} cameras")
 
     n_tracks = 0
     if cfg.tracks is not None:
-        n_tracks = _n_points(cfg, cfg.tracks, cfg.tracks_3d)
+        tab = _read(cfg, cfg.tracks, cfg.tracks_3d)
+        n_tracks = tab.n_points
         _check_numbers(cfg, "[markers] yframe", cfg.yframe, n_tracks, cfg.tracks)
         for w, wing in cfg.wings.items():
             _check_numbers(cfg, f"[wings.{w}]", tuple(wing.marker_names()), n_tracks, cfg.tracks)
-        notes.append(f"tracks: {n_tracks} points, {_row_count(cfg.tracks)} frames")
+        _tracks_frames(cfg, tab.n_frames)
+        notes.append(f"tracks: {n_tracks} points, {tab.n_frames} frames")
+        notes.extend(_window_notes(cfg, tab.n_frames))
     elif cfg.yframe or cfg.wings:
         raise TrialError(cfg.toml_path, "[tracks] file", "required with [markers] or [wings]")
 
     an = cfg.anatomy
     if an is not None:
-        n = _n_points(cfg, an.file, an.is_3d)
+        tab = _read(cfg, an.file, an.is_3d)
         _check_numbers(
-            cfg, "[anatomy]", (*an.yframe, an.front_left, an.front_right, an.rear), n, an.file
+            cfg,
+            "[anatomy]",
+            (*an.yframe, an.front_left, an.front_right, an.rear),
+            tab.n_points,
+            an.file,
         )
+        roles = [("[anatomy] yframe", p) for p in an.yframe] + [
+            (f"[anatomy] {k}", getattr(an, k)) for k in ("front_left", "front_right", "rear")
+        ]
+        _check_shown(
+            an.file, _shown(tab, an.is_3d), roles, 1, "the template needs a row with them all"
+        )
+        notes.append(f"anatomy: {tab.n_frames} frames")
     com = cfg.center_of_mass
     if com is not None and com.file is not None:
-        n = _n_points(cfg, com.file, com.is_3d)
-        _check_numbers(cfg, "[center_of_mass] yframe", com.yframe, n, com.file)
-        rows = _row_count(com.file)
+        tab = _read(cfg, com.file, com.is_3d)
+        _check_numbers(cfg, "[center_of_mass] yframe", com.yframe, tab.n_points, com.file)
+        rows = tab.n_frames
+        shown = _shown(tab, com.is_3d)
         for i, h in enumerate(com.hangs):
-            if h.frames[1] > rows:
+            a, b = h.frames
+            if b > rows:
                 raise TrialError(
                     cfg.toml_path,
                     f"[center_of_mass] hangs[{i}] frames",
-                    f"rows {h.frames[0]}–{h.frames[1]} requested, {cfg.rel(com.file)} has {rows}",
+                    f"rows {a}–{b} requested, {cfg.rel(com.file)} has {rows}",
                 )
+            roles = [("[center_of_mass] yframe", p) for p in com.yframe]
+            _check_shown(
+                com.file, shown[a - 1 : b], roles, a, f"[center_of_mass] hangs[{i}] needs them"
+            )
+        notes.append(f"centre of mass: {len(com.hangs)} hangs in {rows} rows")
     return notes

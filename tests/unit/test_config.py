@@ -54,7 +54,7 @@ def test_minimal_dlt_trial_loads(tmp_path):
         (
             "[tracks]",
             "[markers]\nyframe = [1, 2, 3]\n[wings.LF]\ninner = [3, 4, 5]\n[tracks]",
-            r"\[wings\.LF\]: point 3 is already used by \[markers\] yframe",
+            r"\[wings\.LF\] inner: point 3 is already used by \[markers\] yframe",
         ),
         (
             "image_size = [[1024, 1024], [1024, 1024], [1024, 1024]]",
@@ -86,3 +86,186 @@ def test_symlink_out_of_folder_is_refused(tmp_path):
     _edit(trial, 'file = "tracks_xypts.csv"', 'file = "link.csv"')
     with pytest.raises(TrialError, match=r"\[tracks\] file: path 'link\.csv' leaves"):
         load_trial(trial)
+
+
+# --------------------------------------------------------------------------------------
+# one role per point number
+
+
+ANATOMY = """[anatomy]
+file = "anatomy_xypts.csv"
+yframe = [1, 2, 3]
+front_left = 4
+front_right = 5
+rear = 6
+"""
+COM = """[center_of_mass]
+file = "com_xypts.csv"
+yframe = [1, 2, 3]
+hangs = [{ frames = [1, 5], hang_from = 1 }, { frames = [6, 10], hang_from = 2 }]
+"""
+
+
+@pytest.mark.parametrize(
+    ("extra", "match"),
+    [
+        # a point repeated inside one station
+        (
+            "[wings.LF]\ninner = [4, 4, 6]\n",
+            r"trial\.toml: \[wings\.LF\] inner: point 4 is listed twice",
+        ),
+        # across the stations of one wing (the old check merged them in a dict)
+        (
+            "[wings.LF]\ninner = [4, 5, 7]\nmid = [7, 8, 9]\n",
+            r"\[wings\.LF\] mid: point 7 is already used by \[wings\.LF\] inner TE",
+        ),
+        ("[wings.LF]\nspan = [4, 4]\n", r"\[wings\.LF\] span: point 4 is listed twice"),
+        (
+            "[wings.LF]\nspan = [4, 5]\n[wings.RF]\nspan = [6, 5]\n",
+            r"\[wings\.RF\] span: point 5 is already used by \[wings\.LF\] span outer",
+        ),
+        (
+            "[markers]\nyframe = [1, 2, 1]\n",
+            r"\[markers\] yframe: point 1 is listed twice",
+        ),
+        (
+            ANATOMY.replace("front_right = 5", "front_right = 4"),
+            r"\[anatomy\] front_right: point 4 is already used by \[anatomy\] front_left",
+        ),
+        (
+            ANATOMY.replace("yframe = [1, 2, 3]", "yframe = [1, 1, 3]"),
+            r"\[anatomy\] yframe: point 1 is listed twice",
+        ),
+        (
+            ANATOMY.replace("rear = 6", "rear = 2"),
+            r"\[anatomy\] rear: point 2 is already used by \[anatomy\] yframe",
+        ),
+        (
+            COM.replace("yframe = [1, 2, 3]", "yframe = [1, 1, 3]"),
+            r"\[center_of_mass\] yframe: point 1 is listed twice",
+        ),
+    ],
+)
+def test_a_point_has_one_role(tmp_path, extra, match):
+    write_dlt_trial(tmp_path, extra_toml=extra)
+    with pytest.raises(TrialError, match=match):
+        load_trial(tmp_path)
+
+
+def test_distinct_roles_load(tmp_path):
+    write_dlt_trial(
+        tmp_path,
+        extra_toml="[markers]\nyframe = [1, 2, 3]\n[wings.LF]\ninner = [4, 5, 6]\n" + ANATOMY + COM,
+    )
+    cfg = load_trial(tmp_path)
+    assert cfg.anatomy.front_right == 5 and cfg.center_of_mass.yframe == (1, 2, 3)
+    assert cfg.marker_names()[6] == "LF_inner_TE"
+
+
+# --------------------------------------------------------------------------------------
+# image_size, 3D tracks with 2D files, com_in_yframe
+
+
+def test_image_size_accepts_integral_floats(tmp_path):
+    write_dlt_trial(tmp_path)
+    _edit(tmp_path, "[[1024, 1024], [1024, 1024]", "[[1024.0, 768.0], [1024, 1024]")
+    assert load_trial(tmp_path).cameras.image_size == ((1024, 768), (1024, 1024), (1024, 1024))
+    assert all(isinstance(x, int) for s in load_trial(tmp_path).cameras.image_size for x in s)
+
+
+@pytest.mark.parametrize("bad", ["1024.5", "-1024.0", "0", "inf", "nan"])
+def test_image_size_rejects_fractions_and_non_positive(tmp_path, bad):
+    write_dlt_trial(tmp_path)
+    _edit(tmp_path, "[[1024, 1024], [1024, 1024]", f"[[1024, {bad}], [1024, 1024]")
+    with pytest.raises(
+        TrialError,
+        match=r"trial\.toml: \[cameras\] image_size: camera cam1: width and height must be "
+        r"positive whole pixels",
+    ):
+        load_trial(tmp_path)
+
+
+def _write_3d_trial(folder, extra: str) -> None:
+    folder.mkdir(exist_ok=True)
+    (folder / "trial.toml").write_text(
+        '[trial]\nfps = 200\n\n[tracks]\nfile3d = "tracks_xyz.csv"\n\n'
+        "[markers]\nyframe = [1, 2, 3]\n\n" + extra
+    )
+
+
+@pytest.mark.parametrize(
+    ("extra", "key"),
+    [
+        (ANATOMY, "anatomy"),
+        (COM, "center_of_mass"),
+    ],
+)
+def test_3d_tracks_need_3d_anatomy_and_hang_files(tmp_path, extra, key):
+    _write_3d_trial(tmp_path, extra.replace('file = "', 'file3d = "'))
+    load_trial(tmp_path)  # file3d: fine
+    _write_3d_trial(tmp_path, extra)
+    with pytest.raises(
+        TrialError,
+        match=rf"trial\.toml: \[{key}\] file: with 3D tracks \(\[tracks\] file3d\) give this "
+        r"file as file3d .*a 2D file needs \[cameras\] and \[calibration\]",
+    ):
+        load_trial(tmp_path)
+
+
+def test_2d_anatomy_file_with_3d_tracks_and_a_calibration_loads(tmp_path):
+    # With [cameras] and [calibration] the 2D file can be triangulated: allowed.
+    write_dlt_trial(tmp_path, extra_toml=ANATOMY)
+    _edit(tmp_path, 'file = "tracks_xypts.csv"', 'file3d = "tracks_xyz.csv"')
+    cfg = load_trial(tmp_path)
+    assert cfg.tracks_3d and not cfg.anatomy.is_3d
+
+
+@pytest.mark.parametrize(
+    "other", ['file = "com_xypts.csv"', 'file3d = "com.csv"', "yframe = [1, 2, 3]"]
+)
+def test_com_in_yframe_with_a_file_is_ambiguous(tmp_path, other):
+    write_dlt_trial(tmp_path, extra_toml=f"[center_of_mass]\ncom_in_yframe = [1, 2, -3]\n{other}\n")
+    key = other.split(" ")[0]
+    with pytest.raises(
+        TrialError,
+        match=rf"\[center_of_mass\] com_in_yframe: given together with {key}: give either",
+    ):
+        load_trial(tmp_path)
+
+
+def test_com_in_yframe_alone_loads(tmp_path):
+    write_dlt_trial(tmp_path, extra_toml="[center_of_mass]\ncom_in_yframe = [1, 2, -3]\n")
+    com = load_trial(tmp_path).center_of_mass
+    assert com.com_in_yframe == (1.0, 2.0, -3.0) and com.file is None
+
+
+# --------------------------------------------------------------------------------------
+# the trial.toml file itself
+
+
+def test_trial_toml_path_stands_for_its_folder(tmp_path):
+    write_dlt_trial(tmp_path / "t")
+    cfg = load_trial(tmp_path / "t" / "trial.toml")
+    assert cfg.root == (tmp_path / "t").resolve() and cfg == load_trial(tmp_path / "t")
+    (tmp_path / "t" / "other.toml").write_text("")
+    with pytest.raises(TrialError, match=r"other\.toml: not a trial folder: give the folder"):
+        load_trial(tmp_path / "t" / "other.toml")
+    with pytest.raises(TrialError, match=r"nowhere: trial folder not found"):
+        load_trial(tmp_path / "nowhere")
+
+
+def test_trial_toml_not_utf8_names_the_line(tmp_path):
+    write_dlt_trial(tmp_path)
+    p = tmp_path / "trial.toml"
+    p.write_bytes(b"# notes\n# caf\xe9 au lait\n" + p.read_bytes())  # Latin-1 é
+    with pytest.raises(
+        TrialError, match=r"trial\.toml: line 2: not UTF-8 text \(byte 0xe9 at byte 6 of"
+    ):
+        load_trial(tmp_path)
+
+
+def test_trial_toml_byte_order_mark_is_accepted(tmp_path):
+    write_dlt_trial(tmp_path)
+    p = tmp_path / "trial.toml"
+    p.write_bytes(b"\xef\xbb\xbf" + p.read_bytes())
+    assert load_trial(tmp_path).fps == 1000
