@@ -431,7 +431,7 @@ def write_xypts(
     F, P, C, _ = data.shape
     names = names or [f"pt{p + 1}" for p in range(P)]
     header = [f"{names[p]}_cam{c + 1}_{ax}" for p in range(P) for c in range(C) for ax in "XY"]
-    _atomic_write_text(Path(path), _csv_text(header, data.reshape(F, -1), decimals))
+    _atomic_write_text(Path(path), _csv_text(header, data.reshape(F, len(header)), decimals))
 
 
 def write_xyz(
@@ -442,7 +442,7 @@ def write_xyz(
     F, P, _ = data.shape
     names = names or [f"pt{p + 1}" for p in range(P)]
     header = [f"{names[p]}_{ax}" for p in range(P) for ax in "XYZ"]
-    _atomic_write_text(Path(path), _csv_text(header, data.reshape(F, -1), decimals))
+    _atomic_write_text(Path(path), _csv_text(header, data.reshape(F, len(header)), decimals))
 
 
 def dlt_text(L: np.ndarray) -> str:

@@ -131,7 +131,7 @@ def _from_control(ctx: Context) -> tuple[Rig, pd.DataFrame, dict]:
             raise TrialError(path, f"camera {name} (cam{c + 1}_X/Y)", str(exc)) from exc
         cam = res.camera
         if res.n_rejected:
-            rows_bad = np.flatnonzero(res.rejected) + 2  # file rows (header is row 1)
+            rows_bad = np.flatnonzero(res.rejected) + 1  # data rows from 1 (line = row + 1)
             ctx.warn(
                 f"{cfg.rel(path)}: {res.n_rejected} control points of {name} dropped as "
                 f"outliers (rows {', '.join(map(str, rows_bad[:10]))}"
