@@ -29,7 +29,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .validate import validate_trial
 
     cfg = load_trial(args.trial)
-    validate_trial(cfg)
+    for note in validate_trial(cfg):
+        if note.startswith("note:") and not args.quiet:  # advice, not the inventory
+            print(note, file=sys.stderr)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()] if args.stages else None
     out = Path(args.out) if args.out else None
     kw = {"log": lambda msg: None} if args.quiet else {}

@@ -307,3 +307,15 @@ def test_long_window_is_a_note(tmp_path):
         "note: [smoothing] wing_window = 2 wingbeats is 41 samples (1000 fps, 50 Hz), longer "
         "than the trial's 30 frames: each fit spans the whole trial (29 samples)"
     ]
+
+
+def test_run_prints_the_notes_of_validation(tmp_path, capsys):
+    from dfpipe.pipeline.cli import main
+
+    _body_trial(tmp_path, extra="[wings.LF]\nspan = [4, 5]\n[smoothing]\nwing_window = 2.0\n")
+    toml = tmp_path / "trial.toml"
+    toml.write_text(toml.read_text().replace("fps = 1000\n", "fps = 1000\nwingbeat_hz = 50\n"))
+    main(["run", str(tmp_path), "--stages", "triangulation"])
+    err = capsys.readouterr().err
+    assert "note: [smoothing] wing_window = 2 wingbeats is 41 samples" in err
+    assert "tracks:" not in err  # the inventory is validate's, not run's
