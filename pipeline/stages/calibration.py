@@ -35,6 +35,9 @@ UNITS = {
 }
 
 
+MIN_DISTORTION_RADIUS = 0.3  # focal lengths: below it k1 and k2 are not separately determined
+
+
 def load_rig(ctx: Context) -> Rig:
     """The trial's calibrated rig from calibration.parquet (trial pixel origin)."""
     cams = ctx.config.cameras
@@ -194,6 +197,21 @@ def _from_wand(ctx: Context) -> tuple[Rig, pd.DataFrame, dict]:
         raise TrialError(cal.wand, None, str(exc)) from exc
     for w in res.warnings:
         ctx.warn(w)
+    for c, cam in enumerate(res.rig.cameras):
+        d = cam.distortion
+        if d is None:
+            continue
+        # How far out the wand reaches, in focal lengths: k2·r⁴ is only seen beyond ~0.3.
+        uv = wand[:, :, c].reshape(-1, 2)
+        r = np.hypot((uv[:, 0] - d.cx) / d.fx, (uv[:, 1] - d.cy) / d.fy)
+        r_max = float(np.nanmax(r)) if np.isfinite(r).any() else 0.0
+        if r_max < MIN_DISTORTION_RADIUS:
+            ctx.warn(
+                f"{cams.names[c]}: the wand reaches only r = {r_max:.2f} focal lengths from the "
+                f"image centre, where k1 and k2 trade off against each other (k1 = {d.k1:.3g}, "
+                f"k2 = {d.k2:.3g}): they model the calibrated region, not the lens; do not "
+                "compare them across sessions or use them outside it"
+            )
 
     # Back to the trial's pixel origin: v = H − v_top for the DLT and the distortion centre.
     out = []

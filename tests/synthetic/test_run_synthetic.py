@@ -185,3 +185,17 @@ def test_wing_marker_smoothing_option(tmp_path):
     # thesis's 0.4 brings on this wing (measured: raw 0.51/0.37/0.66°, 0.15 → 0.34/0.23/0.40°,
     # 0.4 → 0.50/0.24/2.8°).
     assert smooth[1] < 0.8 * raw[1] and smooth[2] < raw[2]
+
+
+def test_radial2_from_a_narrow_wand_warns_that_k1_k2_are_not_the_lens(tmp_path):
+    # The small arena's wand spans ≈ 0.12 focal lengths: k1 and k2 trade off there (the
+    # generator's lens has none, the fit reports k2 ≈ 10), though the 3D points are as good
+    # as without distortion (0.136 vs 0.137 mm RMS, seed 1).
+    trial = tmp_path / "t"
+    assert main(["synth", str(trial), "--seed", "1", "--frames", "60"]) == 0
+    toml = trial / "trial.toml"
+    toml.write_text(toml.read_text().replace('distortion = "none"', 'distortion = "radial2"'))
+    assert main(["run", str(trial), "--quiet", "--stages", "calibration"]) == 0
+    man = json.loads((trial / "dfpipe" / "manifest.json").read_text())
+    narrow = [w for w in man["warnings"] if "focal lengths from the image centre" in w]
+    assert len(narrow) == 3  # every camera
