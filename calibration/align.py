@@ -86,6 +86,13 @@ def frame_from_axes(
             raise ValueError("axis points: the +x point lies straight above or below the origin")
         x = _unit(x, "horizontal part of X − O")
     y = np.cross(z, x)
+    if down is not None and ey @ y <= 0:
+        # Gravity fixed z, so the +y point is not needed for y; it must still agree, or the
+        # axis points are mislabelled (x and y swapped, or a point marked on the wrong side).
+        raise ValueError(
+            "axis points: the +y point lies on the −y side of the frame that +x and gravity "
+            "define (are the +x and +y points swapped?)"
+        )
     R_new_old = np.stack([x, y, z])
     return R_new_old, -R_new_old @ o
 

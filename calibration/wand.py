@@ -59,7 +59,19 @@ from .camera import Camera, Rig
 from .distortion import Radial2
 from .dlt import from_krt
 
-__all__ = ["WandOptions", "WandResult", "calibrate_wand"]
+__all__ = ["WandDataError", "WandOptions", "WandResult", "calibrate_wand"]
+
+
+class WandDataError(ValueError):
+    """The recording cannot give a calibration (as opposed to a misuse of the function).
+
+    source : which input is at fault, "wand", "axes" or "gravity", so that the caller can
+        name its file.
+    """
+
+    def __init__(self, source: str, message: str) -> None:
+        super().__init__(message)
+        self.source = source
 
 
 @dataclass(frozen=True)
@@ -326,9 +338,10 @@ def _initial_rig(
     np.fill_diagonal(shared, 0)
     a, b = np.unravel_index(np.argmax(shared), shared.shape)
     if shared[a, b] < opts.min_pair_frames:
-        raise ValueError(
+        raise WandDataError(
+            "wand",
             f"no camera pair shares at least {opts.min_pair_frames} wand frames with both ends "
-            f"seen in both cameras (best: cameras {a + 1} and {b + 1} with {shared[a, b]})"
+            f"seen in both cameras (best: cameras {a + 1} and {b + 1} with {shared[a, b]})",
         )
     side = image_sizes.max(axis=1).astype(float)
     lo, hi, n = opts.focal_grid
@@ -342,9 +355,10 @@ def _initial_rig(
         ends[:, :, a], ends[:, :, b], fa, fb, centres[a], centres[b], length, grid, opts
     )
     if best is None:
-        raise ValueError(
+        raise WandDataError(
+            "wand",
             f"cameras {a + 1} and {b + 1}: no consistent relative pose from their "
-            f"{len(frames)} shared wand frames (is each end the same point in both?)"
+            f"{len(frames)} shared wand frames (is each end the same point in both?)",
         )
     _, f1, f2, R, t, _ = best
     if (fa is None or fb is None) and n > 1 and f1 in (grid[0], grid[-1]):
@@ -380,10 +394,11 @@ def _initial_rig(
             j, k = np.unravel_index(np.argmax(pair), pair.shape)
             if pair[j, k] < opts.min_pair_frames:
                 lonely = ", ".join(str(i + 1) for i in np.flatnonzero(~placed))
-                raise ValueError(
+                raise WandDataError(
+                    "wand",
                     f"camera(s) {lonely} share fewer than {opts.min_pair_frames} wand frames "
                     f"(both ends seen) with the cameras already placed, and see fewer than "
-                    f"{opts.min_pnp_points} points those cameras triangulate"
+                    f"{opts.min_pnp_points} points those cameras triangulate",
                 )
             fr = np.flatnonzero(wand_seen[:, j] & wand_seen[:, k])
             e = uv[: 2 * n_wand].reshape(n_wand, 2, C, 2)[fr]
@@ -392,9 +407,10 @@ def _initial_rig(
                 e[:, :, j], e[:, :, k], cams.f[j], fk, cams.c[j], cams.c[k], length, grid, opts
             )
             if got is None:
-                raise ValueError(
+                raise WandDataError(
+                    "wand",
                     f"cameras {j + 1} and {k + 1}: no consistent relative pose from their "
-                    f"{len(fr)} shared wand frames"
+                    f"{len(fr)} shared wand frames",
                 )
             _, _, fk_best, R_kj, t_kj, _ = got
             R_j = Rotation.from_rotvec(cams.rvec[j]).as_matrix()
@@ -645,16 +661,17 @@ def calibrate_wand(
     seen = np.isfinite(wand_uv).all(axis=-1)  # (F, 2, C)
     usable = (seen.sum(axis=2) >= 2).all(axis=1)
     if usable.sum() < opts.min_pair_frames:
-        raise ValueError(
+        raise WandDataError(
+            "wand",
             f"wand: need at least {opts.min_pair_frames} frames with each end seen by 2+ "
-            f"cameras, got {int(usable.sum())} of {F}"
+            f"cameras, got {int(usable.sum())} of {F}",
         )
     frames = np.flatnonzero(usable)
     per_cam = seen[frames].any(axis=1).sum(axis=0)
     if np.any(per_cam == 0):
         lonely = ", ".join(str(i + 1) for i in np.flatnonzero(per_cam == 0))
-        raise ValueError(
-            f"camera(s) {lonely} see no wand end in any frame that other cameras also see"
+        raise WandDataError(
+            "wand", f"camera(s) {lonely} see no wand end in any frame that other cameras also see"
         )
 
     # Points: ends of the usable wand frames (2j + e), then background points.
@@ -704,8 +721,8 @@ def calibrate_wand(
             warnings.append(f"{bad_bg.size} background point(s) rejected as outliers ({rule})")
         say(f"rejected {bad_frames.size} wand frame(s), {bad_bg.size} background point(s): {rule}")
         if keep.sum() < opts.min_pair_frames:
-            raise ValueError(
-                f"wand: only {int(keep.sum())} frames left after outlier rejection ({rule})"
+            raise WandDataError(
+                "wand", f"wand: only {int(keep.sum())} frames left after outlier rejection ({rule})"
             )
     intr_std = _intrinsics_std(J, bundle, sol)
     if not sol.success:
@@ -907,7 +924,9 @@ def _camera_covariance(J: scipy.sparse.csc_matrix, bundle: _Bundle, sigma2: floa
 def _check_cameras(obs: _Obs, C: int) -> None:
     n = np.bincount(obs.cam, minlength=C)
     for i in np.flatnonzero(n < 6):
-        raise ValueError(f"camera {i + 1}: only {n[i]} wand/background observations left; need ≥ 6")
+        raise WandDataError(
+            "wand", f"camera {i + 1}: only {n[i]} wand/background observations left; need ≥ 6"
+        )
 
 
 def _to_camera1_gauge(cams: _Cams, X: np.ndarray) -> tuple[_Cams, np.ndarray]:
@@ -936,17 +955,20 @@ def _lab_frame(rig: Rig, axes_uv, gravity_uv, R_cam1, t_cam1, volume_centre):
         try:
             down = align.gravity_down(P)
         except ValueError as exc:
-            raise ValueError(f"gravity_uv: {exc}") from exc
+            raise WandDataError("gravity", f"plumb line: {exc}") from exc
     if axes_uv is not None:
         A = rig.triangulate(axes_uv).xyz  # (R, 3, 3)
         ok = np.isfinite(A).all(axis=-1).sum(axis=0)  # (3,)
         if np.any(ok == 0):
             missing = [n for n, k in zip(("origin", "+x", "+y"), ok, strict=True) if k == 0]
-            raise ValueError(
-                f"axes_uv: {', '.join(missing)} point not seen by 2+ cameras in any row"
+            raise WandDataError(
+                "axes", f"{', '.join(missing)} point not seen by 2+ cameras in any row"
             )
         mean = np.nanmean(A, axis=0)
-        R, t = align.frame_from_axes(mean[0], mean[1], mean[2], down=down)
+        try:
+            R, t = align.frame_from_axes(mean[0], mean[1], mean[2], down=down)
+        except ValueError as exc:
+            raise WandDataError("axes", str(exc)) from exc
         return R, t, "axes" if down is None else "axes+gravity"
     R, t = align.frame_from_camera(R_cam1, t_cam1, down=down)
     # Origin at the centre of the wand volume (the DLT of camera 1 needs it off camera 1).

@@ -21,7 +21,7 @@ The chain, each step a pure function of arrays:
    the Euler branch is decided on the smoothed rotation (``continuous_euler_guided``).
 
 Shapes: F flight frames, N rows of a still file, L landmarks. Lengths in the trial's unit
-(mm), angles rad, time s.
+(mm or m), angles rad, time s.
 """
 
 from __future__ import annotations
@@ -353,7 +353,7 @@ def continuous_euler_guided(
 class BodyKinematics:
     """Smoothed body kinematics, per frame (F frames; NaN where there is no pose).
 
-    com, com_vel, com_acc : (F, 3) lab, mm, mm/s, mm/s².
+    com, com_vel, com_acc : (F, 3) lab, in the trial's length unit (mm or m), per s, per s².
     euler, euler_rate, euler_acc : (F, 3) (yaw φ, pitch θ, roll ψ), rad, rad/s, rad/s²:
         continuous and unwrapped; mirrored (F,) bool: the reported angles are on the
         mirrored branch (cos θ < 0).

@@ -26,12 +26,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     from .config import load_trial
     from .runner import run_trial
     from .stages import REGISTRY
-    from .validate import validate_trial
 
     cfg = load_trial(args.trial)
-    for note in validate_trial(cfg):
-        if note.startswith("note:") and not args.quiet:  # advice, not the inventory
-            print(note, file=sys.stderr)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()] if args.stages else None
     out = Path(args.out) if args.out else None
     kw = {"log": lambda msg: None} if args.quiet else {}
@@ -171,7 +167,8 @@ def build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser(
         "validate",
         help="check a trial folder without computing anything",
-        description="Check trial.toml and the headers of every file it names.",
+        description="Check trial.toml and read every file it names in full, without "
+        "computing anything (dfpipe run does the same first).",
     )
     v.add_argument("trial", help="the trial folder (holds trial.toml)")
     v.set_defaults(func=_cmd_validate)

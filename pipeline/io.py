@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import tempfile
 from collections.abc import Mapping
@@ -68,6 +69,8 @@ class atomic_write:
 
 
 def _jsonable(obj: Any) -> Any:
+    """Plain JSON values; NaN and ±inf become null (bare NaN is not JSON: jq and JavaScript
+    reject it)."""
     if isinstance(obj, Path):
         return obj.as_posix()
     if isinstance(obj, Mapping):
@@ -75,7 +78,9 @@ def _jsonable(obj: Any) -> Any:
     if isinstance(obj, (list, tuple)):
         return [_jsonable(v) for v in obj]
     if hasattr(obj, "item"):  # numpy scalar
-        return obj.item()
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
     return obj
 
 
@@ -127,7 +132,7 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
 
 def write_json(path: str | Path, obj: Any) -> None:
     with atomic_write(path) as tmp:
-        tmp.write_text(json.dumps(_jsonable(obj), indent=2, allow_nan=True) + "\n")
+        tmp.write_text(json.dumps(_jsonable(obj), indent=2, allow_nan=False) + "\n")
 
 
 def file_sha256(path: str | Path) -> str:

@@ -204,7 +204,7 @@ def _fast_values(text: str) -> tuple[list[str], np.ndarray] | None:
     values = df.to_numpy(dtype=float)
     if values.shape != (len(lines) - 1, n + 1) or (np.abs(values) > float(_BOUND)).any():
         return None
-    return [c.strip() for c in lines[0].split(",")], values
+    return [c.strip().strip('"') for c in lines[0].split(",")], values
 
 
 def _load(path: Path) -> tuple[_Csv | Path, list[str], np.ndarray]:

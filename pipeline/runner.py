@@ -37,6 +37,7 @@ from . import __version__
 from .config import TrialConfig
 from .errors import TrialError
 from .io import atomic_write, file_sha256, read_table, write_json, write_table
+from .validate import validate_trial
 
 __all__ = ["Context", "Stage", "StageResult", "Table", "run_trial", "stage_key"]
 
@@ -187,35 +188,44 @@ def _outputs_intact(out_dir: Path, entry: Mapping[str, Any]) -> bool:
     return True
 
 
+def _downstream(registry: Mapping[str, Stage], name: str) -> list[str]:
+    """The stages that need ``name``, directly or through others, in registry order."""
+    below = {name}
+    for n, st in registry.items():  # registry order is a topological order
+        if below & set(st.requires):
+            below.add(n)
+    return [n for n in registry if n in below and n != name]
+
+
+def _remove_outputs(out_dir: Path, entry: Mapping[str, Any] | None) -> None:
+    """Delete the files an earlier manifest entry lists as the stage's outputs (only those)."""
+    for name in (entry or {}).get("outputs", []):
+        (out_dir / name).unlink(missing_ok=True)
+
+
 def _record_failure(
     out_dir: Path,
     manifest: dict[str, Any],
     registry: Mapping[str, Stage],
-    plan: list[Stage],
     stage: Stage,
     entries: dict[str, dict[str, Any]],
-    previous: Mapping[str, dict[str, Any]],
+    previous: dict[str, dict[str, Any]],
     exc: Exception,
 ) -> None:
     """A stage raised: keep the folder consistent before the error propagates.
 
-    The failed stage's outputs from an earlier run, and those of every stage after it in
-    the plan, no longer follow from the inputs: they are removed (dfpipe's own files only,
-    as the manifest lists them), and the manifest records the failure.
+    The failed stage's outputs from an earlier run, and those of every stage that depends on
+    it, no longer follow from the inputs: they are removed (dfpipe's own files only, as the
+    manifest lists them), and the manifest records the failure.
     """
+    _remove_outputs(out_dir, previous.get(stage.name))
     entries[stage.name] = {"name": stage.name, "status": "failed", "error": str(exc),
                            "outputs": []}  # fmt: skip
-    doomed = plan[plan.index(stage) :]
-    for st in doomed:
-        for name in (previous.get(st.name) or {}).get("outputs", []):
-            (out_dir / name).unlink(missing_ok=True)
-        if st is not stage:
-            entries.pop(st.name, None)
-    gone = {st.name for st in doomed} - {stage.name}
+    for n in _downstream(registry, stage.name):
+        _remove_outputs(out_dir, entries.pop(n, None) or previous.get(n))
+        previous.pop(n, None)
     manifest["stages"] = [
-        entries.get(n) or previous[n]
-        for n in registry
-        if n not in gone and (n in entries or n in previous)
+        entries.get(n) or previous[n] for n in registry if n in entries or n in previous
     ]
     manifest["warnings"] = [
         f"{e['name']}: {w}" for e in manifest["stages"] for w in e.get("warnings", [])
@@ -223,6 +233,47 @@ def _record_failure(
     manifest["failed"] = stage.name
     if out_dir.exists():
         write_json(out_dir / MANIFEST, manifest)
+
+
+def _run_stage(
+    stage: Stage,
+    config: TrialConfig,
+    out_dir: Path,
+    params: Mapping[str, Any],
+    log: Callable[[str], None],
+) -> dict[str, Any]:
+    """Compute one stage and write its outputs atomically → the manifest entry's results."""
+    ctx = Context(config, out_dir, log)
+    t0 = time.perf_counter()
+    result = stage.compute(ctx)
+    produced = set(result.tables) | set(result.texts)
+    if produced != set(stage.outputs):
+        raise RuntimeError(
+            f"stage {stage.name} returned {sorted(produced)}, declared {list(stage.outputs)}"
+        )
+    for name, text in result.texts.items():
+        with atomic_write(out_dir / name) as tmp:
+            tmp.write_text(text)
+    for name, table in result.tables.items():
+        df = table.df
+        if "trial" not in df.columns:
+            df = df.assign(trial=config.name)
+            df = df[["trial", *table.df.columns]]
+        write_table(
+            out_dir / name, df, units=table.units, stage=stage.name,
+            params={**params, **result.params},
+        )  # fmt: skip
+    seconds = time.perf_counter() - t0
+    log(f"{stage.name}: done in {seconds:.2f} s → {', '.join(stage.outputs)}")
+    return {
+        "status": "run",
+        "outputs": list(stage.outputs),
+        "output_hashes": {n: file_sha256(out_dir / n) for n in stage.outputs},
+        "seconds": round(seconds, 3),
+        "summary": result.summary,
+        "settled": result.params,
+        "warnings": ctx.warnings,
+    }
 
 
 def run_trial(
@@ -234,13 +285,18 @@ def run_trial(
     stages: Iterable[str] | None = None,
     log: Callable[[str], None] = _stderr,
 ) -> dict[str, Any]:
-    """Run the trial's stages into ``out_dir`` (default TRIAL/dfpipe) → the manifest dict.
+    """Validate the trial, then run its stages into ``out_dir`` (default TRIAL/dfpipe) → the
+    manifest dict. Bad input raises ``TrialError`` before anything is written.
 
     force : recompute the requested stages (all, when none are named) even when their
         outputs are up to date; their upstream stages are still reused when they can be.
     """
     out_dir = Path(out_dir) if out_dir is not None else config.root / "dfpipe"
     plan = resolve_stages(registry, stages)
+    # The whole trial is checked before any stage starts, so bad input leaves no output.
+    for note in validate_trial(config):
+        if note.startswith("note:"):  # advice; the inventory is for `dfpipe validate`
+            log(note)
     requested = {s.name for s in plan} if stages is None else set(stages)
     previous = {e["name"]: e for e in _load_manifest(out_dir).get("stages", [])}
     hashes = {config.rel(p): file_sha256(p) for p in config.input_files() if p.exists()}
@@ -267,6 +323,8 @@ def run_trial(
         entry: dict[str, Any] = {"name": stage.name, "key": key, "params": params, "inputs": ins}
         old = previous.get(stage.name)
         if reason is not None:
+            # An earlier run's tables no longer describe this trial: remove them.
+            _remove_outputs(out_dir, old)
             entry.update(status="skipped", reason=reason, outputs=[])
             log(f"{stage.name}: skipped ({reason})")
         elif (
@@ -280,45 +338,11 @@ def run_trial(
             log(f"{stage.name}: up to date, reused")
         else:
             log(f"{stage.name}: running")
-            ctx = Context(config, out_dir, log)
-            t0 = time.perf_counter()
             try:
-                result = stage.compute(ctx)
+                entry.update(_run_stage(stage, config, out_dir, params, log))
             except Exception as exc:
-                _record_failure(out_dir, manifest, registry, plan, stage, entries, previous, exc)
+                _record_failure(out_dir, manifest, registry, stage, entries, previous, exc)
                 raise
-            produced = set(result.tables) | set(result.texts)
-            if produced != set(stage.outputs):
-                raise RuntimeError(
-                    f"stage {stage.name} returned {sorted(produced)}, "
-                    f"declared {list(stage.outputs)}"
-                )
-            for name, text in result.texts.items():
-                with atomic_write(out_dir / name) as tmp:
-                    tmp.write_text(text)
-            for name, table in result.tables.items():
-                df = table.df
-                if "trial" not in df.columns:
-                    df = df.assign(trial=config.name)
-                    df = df[["trial", *table.df.columns]]
-                write_table(
-                    out_dir / name,
-                    df,
-                    units=table.units,
-                    stage=stage.name,
-                    params={**params, **result.params},
-                )
-            seconds = time.perf_counter() - t0
-            entry.update(
-                status="run",
-                outputs=list(stage.outputs),
-                output_hashes={n: file_sha256(out_dir / n) for n in stage.outputs},
-                seconds=round(seconds, 3),
-                summary=result.summary,
-                settled=result.params,
-                warnings=ctx.warnings,
-            )
-            log(f"{stage.name}: done in {seconds:.2f} s → {', '.join(stage.outputs)}")
         entries[stage.name] = entry
         # Stages outside this plan keep their last record, so the manifest describes the folder.
         manifest["stages"] = [

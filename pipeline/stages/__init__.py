@@ -2,7 +2,7 @@
 
 Each module exports ``STAGE`` (a ``runner.Stage``): a thin adapter from trial files and
 upstream tables to the pure functions of ``dfpipe.calibration`` and ``dfpipe.pipeline``.
-Later stages (body, wings, smoothing) append themselves here.
+A new stage is one module with its ``STAGE``, added to ``REGISTRY`` below in run order.
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ import pandas as pd
 from dfpipe.calibration.camera import DLT_COLUMNS, Camera, Rig
 from dfpipe.calibration.distortion import Radial2
 from dfpipe.calibration.dlt import decompose, flip_v
+from dfpipe.calibration.wand import WandDataError
 
 from ..config import TrialConfig
 from ..errors import TrialError
@@ -193,8 +194,9 @@ def _from_wand(ctx: Context) -> tuple[Rig, pd.DataFrame, dict]:
             options=opts,
             progress=ctx.progress,
         )
-    except ValueError as exc:
-        raise TrialError(cal.wand, None, str(exc)) from exc
+    except WandDataError as exc:
+        path = {"wand": cal.wand, "axes": cal.axes, "gravity": cal.gravity}[exc.source]
+        raise TrialError(path, None, str(exc)) from exc
     for w in res.warnings:
         ctx.warn(w)
     for c, cam in enumerate(res.rig.cameras):

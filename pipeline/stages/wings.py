@@ -1,4 +1,4 @@
-"""Wings stage adapter: points3d + body pose → hinges, stroke planes, wing angles (issue 4).
+"""Wings stage adapter: points3d + body pose → hinges, stroke planes, wing angles.
 
 Reads ``points3d.parquet`` (the wing markers in the lab) and ``body.parquet`` (per frame the
 centre of mass com_x/y/z and R_LB as the quaternion qw, qx, qy, qz), and writes

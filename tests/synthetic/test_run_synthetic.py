@@ -199,3 +199,18 @@ def test_radial2_from_a_narrow_wand_warns_that_k1_k2_are_not_the_lens(tmp_path):
     man = json.loads((trial / "dfpipe" / "manifest.json").read_text())
     narrow = [w for w in man["warnings"] if "focal lengths from the image centre" in w]
     assert len(narrow) == 3  # every camera
+
+
+def test_swapped_axis_points_are_an_error_naming_the_axes_file(tmp_path, capsys):
+    trial = tmp_path / "t"
+    assert main(["synth", str(trial), "--seed", "2", "--frames", "40"]) == 0
+    path = trial / "calibration" / "axes_xypts.csv"
+    df = pd.read_csv(path)
+    p2 = [c for c in df.columns if c.startswith("pt2_")]
+    p3 = [c for c in df.columns if c.startswith("pt3_")]
+    df[p2], df[p3] = df[p3].to_numpy(), df[p2].to_numpy()  # +x and +y points swapped
+    df.to_csv(path, index=False, na_rep="NaN")
+    assert main(["run", str(trial), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "axes_xypts.csv" in err and "+y point lies on the −y side" in err
+    assert not (trial / "dfpipe").exists()

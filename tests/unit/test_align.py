@@ -63,6 +63,15 @@ def test_frame_from_axes_rejects_degenerate_points():
         align.frame_from_axes(o, o, [0, 1.0, 0])
 
 
+def test_frame_from_axes_with_gravity_rejects_swapped_axis_points():
+    o = np.zeros(3)
+    down = [0, 0, -1.0]
+    R, _ = align.frame_from_axes(o, [1.0, 0, 0.1], [0, 1.0, 0.1], down=down)
+    np.testing.assert_allclose(R, np.eye(3), atol=1e-12)
+    with pytest.raises(ValueError, match=r"\+y point lies on the −y side"):
+        align.frame_from_axes(o, [0, 1.0, 0], [1.0, 0, 0], down=down)  # x and y swapped
+
+
 def test_frame_from_camera_without_gravity_is_the_camera_frame():
     R_cam = Rotation.from_euler("xyz", [10, 20, 30], degrees=True).as_matrix()
     t_cam = np.array([1.0, -2.0, 300.0])

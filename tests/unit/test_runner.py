@@ -64,3 +64,33 @@ def test_a_failed_stage_removes_its_stale_outputs_and_those_after_it(tmp_path):
     # the next good run recomputes everything
     man = run_trial(cfg, REGISTRY, log=_quiet)
     assert _statuses(man)["calibration"] == "run" and _statuses(man)["triangulation"] == "run"
+
+
+def test_a_stage_that_becomes_skipped_removes_its_old_outputs(tmp_path):
+    write_dlt_trial(tmp_path)
+    out = tmp_path / "dfpipe"
+    run_trial(load_trial(tmp_path), REGISTRY, log=_quiet)
+    assert (out / "points3d.parquet").exists()
+    toml = tmp_path / "trial.toml"
+    toml.write_text(toml.read_text().split("[tracks]")[0])  # now a calibration alone
+    (tmp_path / "tracks_xypts.csv").unlink()
+    man = run_trial(load_trial(tmp_path), REGISTRY, log=_quiet)
+    assert _statuses(man)["triangulation"] == "skipped"
+    assert sorted(p.name for p in out.iterdir()) == ["calibration.parquet", "manifest.json"]
+
+
+def test_a_failure_removes_dependent_outputs_outside_the_plan_too(tmp_path):
+    write_dlt_trial(tmp_path)
+    cfg = load_trial(tmp_path)
+    out = tmp_path / "dfpipe"
+    run_trial(cfg, REGISTRY, log=_quiet)
+
+    def broken(ctx):
+        raise TrialError(ctx.config.toml_path, "x", "made to fail")
+
+    registry = dict(REGISTRY)
+    registry["calibration"] = replace(REGISTRY["calibration"], compute=broken, version=99)
+    with pytest.raises(TrialError):
+        run_trial(cfg, registry, stages=["calibration"], log=_quiet)  # triangulation not planned
+    assert not (out / "points3d.parquet").exists()
+    assert _statuses(json.loads((out / "manifest.json").read_text())) == {"calibration": "failed"}
