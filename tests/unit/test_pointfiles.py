@@ -378,3 +378,10 @@ def test_fast_path_leaves_anything_else_to_the_careful_path(tmp_path, body):
     from dfpipe.pipeline.pointfiles import _fast_values, _read_text
 
     assert _fast_values(_read_text(_write(tmp_path, XY2 + body))) is None
+
+
+def test_a_quoted_header_reads_the_same_by_either_path(tmp_path):
+    quoted = ",".join(f'"{c}"' for c in XY2.strip().split(",")) + "\n"
+    t = read_xypts(_write(tmp_path, quoted + "1,2,3,4\n"), 2)
+    assert t.names == ("pt1",)
+    np.testing.assert_array_equal(t.data[0, 0], [[1.0, 2.0], [3.0, 4.0]])

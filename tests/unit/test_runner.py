@@ -94,3 +94,12 @@ def test_a_failure_removes_dependent_outputs_outside_the_plan_too(tmp_path):
         run_trial(cfg, registry, stages=["calibration"], log=_quiet)  # triangulation not planned
     assert not (out / "points3d.parquet").exists()
     assert _statuses(json.loads((out / "manifest.json").read_text())) == {"calibration": "failed"}
+
+
+def test_manifest_is_strict_json(tmp_path):
+    from dfpipe.pipeline.io import write_json
+
+    write_json(tmp_path / "m.json", {"a": float("nan"), "b": [1.0, float("inf")], "c": 2})
+    text = (tmp_path / "m.json").read_text()
+    assert json.loads(text) == {"a": None, "b": [1.0, None], "c": 2}
+    assert "NaN" not in text and "Infinity" not in text
