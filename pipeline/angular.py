@@ -30,13 +30,14 @@ __all__ = [
     "omega_markers",
     "omega_quaternion",
     "omega_rotation_matrix",
+    "wrap_angle",
 ]
 
 TWO_PI = 2.0 * np.pi
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    """Angles to (−π, π]."""
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Angles (rad, any shape) to (−π, π]."""
     return np.pi - np.mod(np.pi - a, TWO_PI)
 
 
@@ -86,8 +87,8 @@ def continuous_euler(R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     has_prev = ok & (np.arange(ok.shape[0]).reshape((-1,) + (1,) * (ok.ndim - 1)) > prev)
     prev_nat = np.take_along_axis(nat, np.maximum(prev, 0)[..., None], axis=0)
     with np.errstate(invalid="ignore"):
-        dn = np.sum(_wrap(nat - prev_nat) ** 2, axis=-1)
-        dm = np.sum(_wrap(mir - prev_nat) ** 2, axis=-1)
+        dn = np.sum(wrap_angle(nat - prev_nat) ** 2, axis=-1)
+        dm = np.sum(wrap_angle(mir - prev_nat) ** 2, axis=-1)
     switch = has_prev & (dm < dn)
     branch = (np.cumsum(switch, axis=0) % 2).astype(bool) & ok
     picked = np.where(branch[..., None], mir, nat)

@@ -54,8 +54,6 @@ __all__ = [
     "yframe_axes",
 ]
 
-TWO_PI = 2.0 * np.pi
-
 DOWN = np.array([0.0, 0.0, -1.0])  # gravity in the lab frame (+z up)
 MIN_HANG_SPREAD_DEG = 5.0  # hang lines closer to parallel than this do not locate a point
 
@@ -303,10 +301,6 @@ def alpha_quaternion(q: np.ndarray, q_dot: np.ndarray, q_ddot: np.ndarray) -> np
     return 2.0 * vec / n2 - omega * 2.0 * np.sum(q * q_dot, axis=1)[:, None] / n2
 
 
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return np.pi - np.mod(np.pi - a, TWO_PI)
-
-
 def continuous_euler_guided(
     R: np.ndarray, R_ref: np.ndarray, step: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -343,9 +337,10 @@ def continuous_euler_guided(
     nat = np.stack(matrix_to_zyx(R), axis=-1)
     mir = np.stack(mirrored(*nat.T), axis=-1)
     with np.errstate(invalid="ignore"):
-        use_mir = np.sum(_wrap(mir - ref) ** 2, axis=1) < np.sum(_wrap(nat - ref) ** 2, axis=1)
+        d_mir = np.sum(angular.wrap_angle(mir - ref) ** 2, axis=1)
+        use_mir = d_mir < np.sum(angular.wrap_angle(nat - ref) ** 2, axis=1)
     pick = np.where(use_mir[:, None], mir, nat)
-    pick = pick + TWO_PI * np.round((ref - pick) / TWO_PI)
+    pick = pick + angular.TWO_PI * np.round((ref - pick) / angular.TWO_PI)
     return pick, use_mir & np.isfinite(pick).all(axis=1)
 
 
