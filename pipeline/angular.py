@@ -174,7 +174,10 @@ def omega_markers(r: np.ndarray, r_dot: np.ndarray, R: np.ndarray) -> np.ndarray
     Atb = np.einsum("fki,fk->fi", A, b)
     out = np.full((r.shape[0], 3), np.nan)
     ok = np.isfinite(AtA).all(axis=(1, 2)) & np.isfinite(Atb).all(axis=1)
-    ok[ok] &= np.abs(np.linalg.det(AtA[ok])) > 1e-12
+    # Collinear markers leave ω along their line undetermined. The test is relative
+    # (det against (trace/3)³, both ∝ |d|⁶) so that it does not depend on the length unit.
+    scale = (np.trace(AtA[ok], axis1=1, axis2=2) / 3.0) ** 3
+    ok[ok] &= np.abs(np.linalg.det(AtA[ok])) > 1e-12 * scale
     w_lab = np.linalg.solve(AtA[ok], Atb[ok][..., None])[..., 0]
     out[ok] = np.einsum("fji,fj->fi", R[ok], w_lab)
     return out

@@ -107,3 +107,19 @@ def test_choose_omega(bad):
     w, use_q = choose_omega(we, wq)
     assert use_q.tolist() == [False, False, bad > 0, False]
     np.testing.assert_allclose(w, wq if bad else we)
+
+
+def test_omega_markers_does_not_depend_on_the_length_unit():
+    # markers 8 mm apart, in metres: det(AᵀA) ≈ 1e-13, once below an absolute threshold
+    rng = np.random.default_rng(4)
+    R = Rotation.random(20, random_state=5).as_matrix()
+    body = np.array([[0, 0, 0], [8e-3, 0, 0], [0, 8e-3, 0], [0, 0, 8e-3]])
+    w_lab = rng.normal(size=(20, 3)) * 50
+    r = np.einsum("fij,mj->fmi", R, body)
+    r_dot = np.cross(w_lab[:, None], r)
+    w = omega_markers(r, r_dot, R)
+    np.testing.assert_allclose(w, np.einsum("fji,fj->fi", R, w_lab), rtol=1e-9, atol=1e-9)
+    # collinear markers are still refused
+    line = np.array([[0, 0, 0], [8e-3, 0, 0], [16e-3, 0, 0]])
+    r = np.einsum("fij,mj->fmi", R, line)
+    assert np.isnan(omega_markers(r, np.cross(w_lab[:, None], r), R)).all()
