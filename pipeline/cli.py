@@ -12,6 +12,7 @@ Exit codes: 0 success, 2 bad input (the message names the file and key), 1 other
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -29,7 +30,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     cfg = load_trial(args.trial)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()] if args.stages else None
+    if args.stages is not None and not stages:
+        raise TrialError(None, "--stages", "no stage named")
     out = Path(args.out) if args.out else None
+    if out is not None and out.exists() and not out.is_dir():
+        raise TrialError(out, "--out", "exists and is not a folder")
     kw = {"log": lambda msg: None} if args.quiet else {}
     manifest = run_trial(cfg, REGISTRY, out, force=args.force, stages=stages, **kw)
     out_dir = out or cfg.root / "dfpipe"
@@ -86,21 +91,37 @@ def _cmd_validate(args: argparse.Namespace) -> int:
 
 
 def _cmd_export_dlt(args: argparse.Namespace) -> int:
-    import pandas as pd
+    import json
 
     from dfpipe.calibration.camera import DLT_COLUMNS
 
     from .config import load_trial
+    from .io import read_metadata, read_table
     from .pointfiles import write_dlt
+    from .stages import REGISTRY
 
     cfg = load_trial(args.trial)
+    if cfg.calibration is None:
+        raise TrialError(cfg.toml_path, "[calibration]", "the trial has no calibration to export")
+    if Path(args.file).is_dir():
+        raise TrialError(Path(args.file), None, "is a folder: give the name of the file to write")
     src = (Path(args.out) if args.out else cfg.root / "dfpipe") / "calibration.parquet"
     if not src.is_file():
         raise TrialError(src, None, "no calibration: run `dfpipe run` on the trial first")
-    df = pd.read_parquet(src)
+    df = read_table(src)
     missing = [c for c in ["camera", *DLT_COLUMNS] if c not in df.columns]
     if missing:
         raise TrialError(src, missing[0], "column missing: not a dfpipe calibration table")
+    # Only a table made from the trial as it is now: same cameras, origin and sources.
+    want = json.loads(json.dumps(REGISTRY["calibration"].params(cfg), default=str))
+    made = read_metadata(src).get("params", {})
+    stale = sorted(k for k, v in want.items() if made.get(k) != v)
+    if stale or list(df["camera"]) != list(cfg.cameras.names):
+        raise TrialError(
+            src,
+            stale[0] if stale else "camera",
+            "made from other trial.toml settings than the current ones: run `dfpipe run` first",
+        )
     write_dlt(args.file, df[DLT_COLUMNS].to_numpy(dtype=float))
     cams = ", ".join(map(str, df["camera"]))
     print(f"DLT coefficients of {len(df)} cameras ({cams}, in that column order) → {args.file}")
@@ -240,6 +261,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("dfpipe: interrupted (outputs written so far are complete)", file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader of our output went away (e.g. `| head`): stop quietly, as Unix tools do.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
 
 
 if __name__ == "__main__":

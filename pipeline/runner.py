@@ -155,6 +155,9 @@ def resolve_stages(registry: Mapping[str, Stage], requested: Iterable[str] | Non
     names = list(registry)
     if requested is None:
         return [registry[n] for n in names]
+    requested = list(requested)
+    if not requested:
+        raise TrialError(None, "--stages", f"no stage named (stages: {', '.join(names)})")
     want: set[str] = set()
     for n in requested:
         if n not in registry:
@@ -172,11 +175,26 @@ def resolve_stages(registry: Mapping[str, Stage], requested: Iterable[str] | Non
     return [registry[n] for n in names if n in want]
 
 
-def _load_manifest(out_dir: Path) -> dict[str, Any]:
+def _load_manifest(out_dir: Path, registry: Mapping[str, Stage]) -> dict[str, Any]:
+    """The last run's manifest, its stage entries reduced to what can be trusted: entries
+    of registered stages, with outputs among those the stage declares. Anything unreadable
+    counts as no manifest (every stage then runs)."""
     try:
-        return json.loads((out_dir / MANIFEST).read_text())
-    except (FileNotFoundError, json.JSONDecodeError):
+        man = json.loads((out_dir / MANIFEST).read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return {}
+    if not isinstance(man, dict) or not isinstance(man.get("stages", []), list):
+        return {}
+    stages = []
+    for e in man.get("stages", []):
+        if not isinstance(e, dict) or e.get("name") not in registry:
+            continue
+        declared = set(registry[e["name"]].outputs)
+        outs = e.get("outputs", [])
+        e["outputs"] = [n for n in outs if n in declared] if isinstance(outs, list) else []
+        stages.append(e)
+    man["stages"] = stages
+    return man
 
 
 def _outputs_intact(out_dir: Path, entry: Mapping[str, Any]) -> bool:
@@ -298,7 +316,7 @@ def run_trial(
         if note.startswith("note:"):  # advice; the inventory is for `dfpipe validate`
             log(note)
     requested = {s.name for s in plan} if stages is None else set(stages)
-    previous = {e["name"]: e for e in _load_manifest(out_dir).get("stages", [])}
+    previous = {e["name"]: e for e in _load_manifest(out_dir, registry).get("stages", [])}
     hashes = {config.rel(p): file_sha256(p) for p in config.input_files() if p.exists()}
 
     manifest: dict[str, Any] = {
@@ -344,6 +362,15 @@ def run_trial(
                 _record_failure(out_dir, manifest, registry, stage, entries, previous, exc)
                 raise
         entries[stage.name] = entry
+        changed = old is None or old.get("key") != key
+        if entry["status"] in ("run", "skipped") and changed:
+            # Stages outside this plan built on the previous result are stale now.
+            planned = {st.name for st in plan}
+            for n in _downstream(registry, stage.name):
+                if n not in planned and previous.get(n, {}).get("status") in ("run", "reused"):
+                    _remove_outputs(out_dir, previous.pop(n))
+                    manifest.setdefault("removed", []).append(n)
+                    log(f"{n}: removed (it was built on the previous {stage.name}; run it again)")
         # Stages outside this plan keep their last record, so the manifest describes the folder.
         manifest["stages"] = [
             entries.get(n) or previous[n] for n in registry if n in entries or n in previous

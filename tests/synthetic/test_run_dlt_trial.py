@@ -210,3 +210,25 @@ def test_calibration_alone_writes_calibration_parquet_only(tmp_path):
     cal = pd.read_parquet(tmp_path / "dfpipe" / "calibration.parquet")
     assert list(cal.columns[:15]) == ["trial", "camera", *[f"L{i}" for i in range(1, 12)],
                                       "reproj_rms_px", "n_points"]  # fmt: skip
+
+
+def test_export_dlt_refuses_stale_or_missing_calibrations(tmp_path, capsys):
+    write_dlt_trial(tmp_path / "t")
+    t = tmp_path / "t"
+    assert main(["run", str(t), "--quiet"]) == 0
+    assert main(["export-dlt", str(t), str(tmp_path)]) == 2  # a folder, not a file
+    assert "is a folder" in capsys.readouterr().err
+    toml = t / "trial.toml"
+    toml.write_text(toml.read_text().replace('origin = "top-left"', 'origin = "bottom-left"'))
+    assert main(["export-dlt", str(t), str(tmp_path / "c.csv")]) == 2  # not rerun since
+    assert "other trial.toml settings" in capsys.readouterr().err
+    assert not (tmp_path / "c.csv").exists()
+
+
+def test_run_rejects_an_empty_stage_list_and_an_out_that_is_a_file(tmp_path, capsys):
+    write_dlt_trial(tmp_path / "t")
+    assert main(["run", str(tmp_path / "t"), "--stages", ","]) == 2
+    assert "no stage named" in capsys.readouterr().err
+    (tmp_path / "f").write_text("x")
+    assert main(["run", str(tmp_path / "t"), "--out", str(tmp_path / "f")]) == 2
+    assert "exists and is not a folder" in capsys.readouterr().err

@@ -103,3 +103,56 @@ def test_manifest_is_strict_json(tmp_path):
     text = (tmp_path / "m.json").read_text()
     assert json.loads(text) == {"a": None, "b": [1.0, None], "c": 2}
     assert "NaN" not in text and "Infinity" not in text
+
+
+def test_rerunning_an_upstream_stage_alone_removes_the_stale_stages_after_it(tmp_path):
+    from dfpipe.pipeline.runner import Stage, StageResult, Table
+
+    write_dlt_trial(tmp_path)
+    out = tmp_path / "dfpipe"
+
+    def after(ctx):  # a stage built on points3d
+        n = len(ctx.table("points3d.parquet"))
+        return StageResult({"after.parquet": Table(pd.DataFrame({"n": [n]}), {})})
+
+    registry = dict(REGISTRY)
+    registry["after"] = Stage(
+        name="after", outputs=("after.parquet",), compute=after, inputs=lambda c: [],
+        params=lambda c: {}, skip=lambda c: None, requires=("triangulation",),
+    )  # fmt: skip
+    run_trial(load_trial(tmp_path), registry, log=_quiet)
+    assert (out / "after.parquet").exists()
+    tracks = tmp_path / "tracks_xypts.csv"
+    lines = tracks.read_text().splitlines()
+    tracks.write_text("\n".join(lines[:-1]) + "\n")  # one frame fewer
+    man = run_trial(load_trial(tmp_path), registry, stages=["triangulation"], log=_quiet)
+    assert not (out / "after.parquet").exists()  # built on the old points3d
+    assert "after" not in _statuses(man) and man["removed"] == ["after"]
+    # reusing (or forcing the same inputs) keeps it
+    run_trial(load_trial(tmp_path), registry, log=_quiet)
+    run_trial(load_trial(tmp_path), registry, stages=["triangulation"], force=True, log=_quiet)
+    assert (out / "after.parquet").exists()
+
+
+def test_a_tampered_manifest_cannot_delete_other_files(tmp_path):
+    write_dlt_trial(tmp_path)
+    out = tmp_path / "dfpipe"
+    run_trial(load_trial(tmp_path), REGISTRY, log=_quiet)
+    man = json.loads((out / "manifest.json").read_text())
+    for e in man["stages"]:
+        if e["name"] == "triangulation":
+            e["outputs"].append("../tracks_xypts.csv")
+    (out / "manifest.json").write_text(json.dumps(man))
+    toml = tmp_path / "trial.toml"
+    toml.write_text(toml.read_text().split("[tracks]")[0])  # triangulation now skipped
+    run_trial(load_trial(tmp_path), REGISTRY, log=_quiet)
+    assert (tmp_path / "tracks_xypts.csv").exists()
+    for bad in ("[]", '{"stages": [1, {"x": 2}]}', "not json"):
+        (out / "manifest.json").write_text(bad)
+        run_trial(load_trial(tmp_path), REGISTRY, log=_quiet)  # as if there were none
+
+
+def test_an_empty_stage_list_is_an_error(tmp_path):
+    write_dlt_trial(tmp_path)
+    with pytest.raises(TrialError, match="no stage named"):
+        run_trial(load_trial(tmp_path), REGISTRY, stages=[], log=_quiet)
