@@ -88,10 +88,12 @@ def frame_from_axes(
     y = np.cross(z, x)
     if down is not None and ey @ y <= 0:
         # Gravity fixed z, so the +y point is not needed for y; it must still agree, or the
-        # axis points are mislabelled (x and y swapped, or a point marked on the wrong side).
+        # axis points are mislabelled (x and y swapped, or a point marked on the wrong side),
+        # or the pixels were read in the wrong origin: flipping the image v axis mirrors the
+        # reconstruction, which puts +y on the other side.
         raise ValueError(
             "axis points: the +y point lies on the −y side of the frame that +x and gravity "
-            "define (are the +x and +y points swapped?)"
+            "define (are the +x and +y points swapped, or is [cameras] origin wrong?)"
         )
     R_new_old = np.stack([x, y, z])
     return R_new_old, -R_new_old @ o

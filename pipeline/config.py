@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import codecs
 import difflib
+import os
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -249,7 +250,13 @@ class _Section:
             raise self.err(key, f"must be one of {', '.join(map(repr, choices))}, got {v!r}")
         return v
 
-    def points(self, key: str, n: int | None, *, required: bool = False) -> tuple[int, ...] | None:
+    def points(
+        self, key: str, n: int | None, *, required: bool = False, want: str | None = None
+    ) -> tuple[int, ...] | None:
+        """A list of n (any number if None) 1-based point numbers.
+
+        want : what the error says the list must be, for lists of other 1-based numbers.
+        """
         v = self.get(key, None, required=required)
         if v is None:
             return None
@@ -258,7 +265,8 @@ class _Section:
             or any(isinstance(p, bool) or not isinstance(p, int) or p < 1 for p in v)
             or (n is not None and len(v) != n)
         ):
-            want = f"a list of {n} point numbers" if n else "a list of point numbers"
+            if want is None:
+                want = f"a list of {n} point numbers" if n else "a list of point numbers"
             raise self.err(key, f"must be {want} (1-based integers), got {v!r}")
         return tuple(v)
 
@@ -293,12 +301,16 @@ def load_trial(folder: str | Path) -> TrialConfig:
     """Read and validate ``folder/trial.toml``.
 
     folder : the trial folder, or its ``trial.toml`` (which then stands for its folder).
-    The file must be UTF-8 (a byte-order mark is accepted) and valid TOML.
+    The file must be UTF-8 (a byte-order mark is accepted) and valid TOML. Without
+    ``[trial] name`` the trial is named after the folder as given, not after the target of
+    a symlink to it (``roll-07 -> s_real`` is "roll-07").
     """
     given = Path(folder)
     if given.name == "trial.toml" and not given.is_dir():
         given = given.parent
     root = given.resolve()
+    # The folder's own name, symlinks kept: "." and ".." resolve lexically, as in a shell.
+    name = Path(os.path.abspath(given)).name or root.name
     src = root / "trial.toml"
     if not root.is_dir():
         if root.is_file():
@@ -314,7 +326,7 @@ def load_trial(folder: str | Path) -> TrialConfig:
         raw = tomllib.loads(_utf8(src, data))
     except tomllib.TOMLDecodeError as exc:
         raise TrialError(src, None, f"not valid TOML: {exc}") from exc
-    return parse_trial(raw, root, src)
+    return parse_trial(raw, root, src, default_name=name)
 
 
 def _utf8(src: Path, data: bytes) -> str:
@@ -334,7 +346,12 @@ def _utf8(src: Path, data: bytes) -> str:
         ) from exc
 
 
-def parse_trial(raw: dict, root: Path, src: Path) -> TrialConfig:
+def parse_trial(raw: dict, root: Path, src: Path, default_name: str | None = None) -> TrialConfig:
+    """The validated config of a parsed trial.toml.
+
+    root : the trial folder (resolved); src : its trial.toml, for messages; default_name :
+    the trial's name without ``[trial] name`` (default: the folder's name).
+    """
     top = _Section(src, "top level", raw, _TOP)
     trial = _Section(
         src,
@@ -345,7 +362,7 @@ def parse_trial(raw: dict, root: Path, src: Path) -> TrialConfig:
     fps = trial.number("fps", required=True, positive=True)
     kw: dict[str, Any] = dict(
         root=root,
-        name=trial.string("name", root.name),
+        name=trial.string("name", default_name or root.name),
         fps=fps,
         first_frame=trial.integer("first_frame", 1),
         wingbeat_hz=trial.number("wingbeat_hz", positive=True),
@@ -615,7 +632,9 @@ def _com(sec: _Section, root: Path, tracks_3d: bool, has_rig: bool) -> ComConfig
     hangs = []
     for i, h in enumerate(hangs_raw):
         hs = _Section(sec.src, f"center_of_mass.hangs[{i}]", h, ("frames", "hang_from"))
-        fr = hs.points("frames", 2, required=True)
+        fr = hs.points(
+            "frames", 2, required=True, want="[first, last], 2 rows of the centre-of-mass file"
+        )
         if fr[1] < fr[0]:
             raise hs.err("frames", f"must be [first, last] with first ≤ last, got {list(fr)}")
         vertex = hs.integer("hang_from", required=True, minimum=1)

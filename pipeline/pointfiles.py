@@ -13,7 +13,11 @@
   skipped; every cell must be a finite number.
 
 Text: UTF-8, with or without a byte-order mark (Excel's "CSV UTF-8"); any line ending. Anything
-else is an error naming the line and byte offset.
+else is an error naming the line and byte offset. Fields are separated by commas; a header
+that is one column holding ``;`` or a tab gets an error saying so.
+
+Header first: its layout (duplicate columns, names, the camera count) is checked before any
+data row is split or parsed, so a file with the wrong layout gets a header error.
 
 Rows (point files): line 1 is the header and every following line is one row, with exactly as
 many fields as the header; row r (from 1) is line r + 1. Empty lines at the end of the file are
@@ -36,6 +40,7 @@ import codecs
 import csv
 import io
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,6 +70,17 @@ _XYZ_RE = re.compile(r"^(?P<pt>.+)_(?P<ax>[XYZ])$", re.IGNORECASE)
 _MISSING = frozenset({"", "nan", "-nan", "+nan", "na"})  # compared stripped and lower-cased
 _LINE_BREAK = re.compile(rb"\r\n|\r|\n")
 _PIXEL_PAIR = "a camera sees a point with both pixel coordinates or neither"
+_QUOTE_MAX = 40  # characters of a cell's text quoted in a message; longer ones end in '…'
+
+
+def _cut(text: str) -> str:
+    """A cell's text for a message, cut to ``_QUOTE_MAX`` characters ending in '…'."""
+    return text if len(text) <= _QUOTE_MAX else text[: _QUOTE_MAX - 1] + "…"
+
+
+def _q(text: str) -> str:
+    """A cell's text quoted for a message (``_cut`` short)."""
+    return repr(_cut(text))
 
 
 @dataclass(frozen=True)
@@ -96,7 +112,7 @@ class _Csv:
     def where(self, r: int, j: int | None = None) -> str:
         """``line 11 (row 10), column 3 'pt1_cam2_X'`` for data row index r (from 0), column j."""
         at = f"line {self.lines[r]} (row {r + 1})"
-        return at if j is None else f"{at}, column {j + 1} {self.cols[j]!r}"
+        return at if j is None else f"{at}, column {j + 1} {_q(self.cols[j])}"
 
 
 def _read_text(path: Path) -> str:
@@ -125,9 +141,12 @@ def _blank(record: list[str]) -> bool:
     return len(record) <= 1 and not "".join(record).strip()
 
 
-def _read_csv(path: Path, header_only: bool = False) -> _Csv:
-    """Split a point file into header and rows; TrialError for a row of the wrong length."""
-    text = _read_text(path)
+def _read_csv(path: Path, header_only: bool = False, text: str | None = None) -> _Csv:
+    """Split a point file into header and rows; TrialError for a row of the wrong length.
+
+    text : the file's text when already read (``_read_text``), else it is read here.
+    """
+    text = _read_text(path) if text is None else text
     reader = csv.reader(io.StringIO(text, newline=""))
     records: list[tuple[int, list[str]]] = []  # (first line, fields)
     end = 0
@@ -207,17 +226,25 @@ def _fast_values(text: str) -> tuple[list[str], np.ndarray] | None:
     return [c.strip().strip('"') for c in lines[0].split(",")], values
 
 
-def _load(path: Path) -> tuple[_Csv | Path, list[str], np.ndarray]:
-    """(split file or its path, header, (R, K) values) of a point file; TrialError if bad.
+def _load(
+    path: Path, layout: Callable[[list[str]], tuple[list[str], np.ndarray]]
+) -> tuple[_Csv | Path, list[str], np.ndarray, np.ndarray]:
+    """(split file or its path, names, index, (R, K) values) of a point file; TrialError if bad.
 
+    The file is decoded once; its header goes through ``layout`` (header columns → point
+    names and column index, or a TrialError) before any row is split or parsed, so a file
+    with the wrong layout (another delimiter, say) gets a header error, not a cell error.
     The split file comes back only from the careful path; where the fast one sufficed, the
     path stands in for it (``_check_whole`` splits the file only to word an error).
     """
-    fast = _fast_values(_read_text(path))
-    if fast is not None:
-        return path, fast[0], fast[1]
-    t = _read_csv(path)
-    return t, t.cols, _numbers(t)
+    text = _read_text(path)
+    cols = _read_csv(path, header_only=True, text=text).cols
+    names, index = layout(cols)
+    fast = _fast_values(text)
+    if fast is not None and fast[0] == cols:  # a quoted comma in the header: careful path
+        return path, names, index, fast[1]
+    t = _read_csv(path, text=text)
+    return t, names, index, _numbers(t)
 
 
 def _parse(cells: pd.Series) -> tuple[np.ndarray, np.ndarray]:
@@ -243,11 +270,11 @@ def _numbers(t: _Csv) -> np.ndarray:
     bad = ~missing & ~(np.abs(values) <= float(_BOUND))  # text, inf, or absurd
     if bad.any():
         r, j = divmod(int(np.flatnonzero(bad)[0]), K)
-        text = t.rows[r][j]
+        text = _q(t.rows[r][j])
         if np.isnan(values[r * K + j]):
-            msg = f"not a number: {text!r} (missing is empty, NaN or NA)"
+            msg = f"not a number: {text} (missing is empty, NaN or NA)"
         else:
-            msg = f"not a finite coordinate of plausible size (|value| ≤ {_BOUND}): {text!r}"
+            msg = f"not a finite coordinate of plausible size (|value| ≤ {_BOUND}): {text}"
         raise TrialError(t.path, t.where(r, j), msg)
     return values.reshape(-1, K)
 
@@ -270,12 +297,59 @@ def _check_whole(t: _Csv | Path, values: np.ndarray, index: np.ndarray, rule: st
     groups = index.reshape(-1, index.shape[-1])[partial[r]]  # the partial points of row r
     j = min(int(c) for c in groups.ravel() if np.isnan(values[r, c]))
     group = next(g for g in groups if j in g)
-    have = ", ".join(f"{t.cols[c]} = {t.rows[r][c].strip()}" for c in group if c != j)
+    have = ", ".join(f"{_cut(t.cols[c])} = {_cut(t.rows[r][c].strip())}" for c in group if c != j)
     raise TrialError(t.path, t.where(r, j), f"missing, but {have}: {rule}")
+
+
+def _check_columns(path: Path, cols: list[str], example: str) -> None:
+    """TrialError for a header split by another delimiter, a first line of numbers (no
+    header), or a column named twice.
+
+    Checked before the names are matched, so the message says what is wrong with the header
+    as a whole rather than with the first column it spoils. example : a header cell of the
+    file's kind, for the message.
+    """
+    if len(cols) == 1:
+        for delim, name in ((";", "';'"), ("\t", "tab")):
+            if delim in cols[0]:
+                raise TrialError(
+                    path,
+                    "header",
+                    f"one column {_q(cols[0])}: the file seems to use {name} as delimiter; "
+                    "dfpipe reads comma-separated files",
+                )
+    values, _ = _parse(pd.Series(cols, dtype=object))
+    if np.isfinite(values).any():
+        j = int(np.flatnonzero(np.isfinite(values))[0])
+        raise TrialError(
+            path,
+            f"column {j + 1} {_q(cols[j])}",
+            f"expected a header like {example}: the first line holds numbers (is the header "
+            "row missing?)",
+        )
+    first: dict[str, int] = {}
+    for j, col in enumerate(cols):
+        if col in first and col:  # empty names (trailing commas): the name check says so
+            raise TrialError(
+                path,
+                "header",
+                f"column {_q(col)} appears twice (columns {first[col] + 1} and {j + 1})",
+            )
+        first[col] = j
+
+
+def _same_coordinate(path: Path, cols: list[str], i: int, j: int) -> TrialError:
+    """Columns i and j (from 0) spell the same coordinate differently (X and U, x and X)."""
+    return TrialError(
+        path,
+        "header",
+        f"columns {i + 1} {_q(cols[i])} and {j + 1} {_q(cols[j])} name the same coordinate",
+    )
 
 
 def _layout_2d(path: Path, cols: list[str], n_cameras: int) -> tuple[list[str], np.ndarray]:
     """Map header columns to (point, camera, axis) → column index; names in first-seen order."""
+    _check_columns(path, cols, "pt1_cam1_X")
     names: list[str] = []
     entries = []
     for j, col in enumerate(cols):
@@ -283,7 +357,7 @@ def _layout_2d(path: Path, cols: list[str], n_cameras: int) -> tuple[list[str], 
         if not m:
             raise TrialError(
                 path,
-                f"column {j + 1} {col!r}",
+                f"column {j + 1} {_q(col)}",
                 "expected a header like pt1_cam1_X (or NAME_cam1_U)",
             )
         pt, cam, ax = m["pt"], int(m["cam"]), m["ax"].upper()
@@ -292,11 +366,16 @@ def _layout_2d(path: Path, cols: list[str], n_cameras: int) -> tuple[list[str], 
         if not 1 <= cam <= n_cameras:
             raise TrialError(
                 path,
-                f"column {col!r}",
+                f"column {_q(col)}",
                 f"names camera {cam}, but the trial has {n_cameras} cameras",
             )
         entries.append((names.index(pt), cam - 1, 0 if ax in "XU" else 1, j))
     n_pts = len(names)
+    index = np.full((n_pts, n_cameras, 2), -1)
+    for p, c, a, j in entries:
+        if index[p, c, a] >= 0:
+            raise _same_coordinate(path, cols, int(index[p, c, a]), j)
+        index[p, c, a] = j
     if len(cols) != n_pts * n_cameras * 2:
         raise TrialError(
             path,
@@ -304,11 +383,6 @@ def _layout_2d(path: Path, cols: list[str], n_cameras: int) -> tuple[list[str], 
             f"{len(cols)} columns for {n_pts} points and {n_cameras} cameras; "
             f"expected {n_pts * n_cameras * 2} (2 per point and camera)",
         )
-    index = np.full((n_pts, n_cameras, 2), -1)
-    for p, c, a, j in entries:
-        if index[p, c, a] >= 0:
-            raise TrialError(path, f"column {cols[j]!r}", "appears twice")
-        index[p, c, a] = j
     missing = np.argwhere(index < 0)
     if missing.size:
         p, c, a = missing[0]
@@ -318,24 +392,27 @@ def _layout_2d(path: Path, cols: list[str], n_cameras: int) -> tuple[list[str], 
 
 def _layout_3d(path: Path, cols: list[str]) -> tuple[list[str], np.ndarray]:
     """Map header columns to (point, axis) → column index; names in first-seen order."""
+    _check_columns(path, cols, "pt1_X")
     names: list[str] = []
     entries = []
     for j, col in enumerate(cols):
         m = _XYZ_RE.match(col)
         if not m:
-            raise TrialError(path, f"column {j + 1} {col!r}", "expected a header like pt1_X")
+            raise TrialError(path, f"column {j + 1} {_q(col)}", "expected a header like pt1_X")
         if m["pt"] not in names:
             names.append(m["pt"])
         entries.append((names.index(m["pt"]), "XYZ".index(m["ax"].upper()), j))
+    index = np.full((len(names), 3), -1)
+    for p, a, j in entries:
+        if index[p, a] >= 0:
+            raise _same_coordinate(path, cols, int(index[p, a]), j)
+        index[p, a] = j
     if len(cols) != 3 * len(names):
         raise TrialError(
             path,
             "header",
             f"{len(cols)} columns for {len(names)} points; expected {3 * len(names)}",
         )
-    index = np.full((len(names), 3), -1)
-    for p, a, j in entries:
-        index[p, a] = j
     if (index < 0).any():
         p, a = np.argwhere(index < 0)[0]
         raise TrialError(path, "header", f"no column for {names[p]}_{'XYZ'[a]}")
@@ -352,8 +429,7 @@ def read_xypts_header(path: str | Path, n_cameras: int) -> tuple[str, ...]:
 def read_xypts(path: str | Path, n_cameras: int) -> PointTable:
     """Read a DLTdv xypts file → PointTable with data (F, P, C, 2), NaN where missing."""
     path = Path(path)
-    t, cols, values = _load(path)
-    names, index = _layout_2d(path, cols, n_cameras)
+    t, names, index, values = _load(path, lambda cols: _layout_2d(path, cols, n_cameras))
     _check_whole(t, values, index, _PIXEL_PAIR)
     return PointTable(path, values[:, index], tuple(names))
 
@@ -361,8 +437,7 @@ def read_xypts(path: str | Path, n_cameras: int) -> PointTable:
 def read_xyz(path: str | Path) -> PointTable:
     """Read a 3D track file (``pt1_X,pt1_Y,pt1_Z,…``) → PointTable with data (F, P, 3)."""
     path = Path(path)
-    t, cols, values = _load(path)
-    names, index = _layout_3d(path, cols)
+    t, names, index, values = _load(path, lambda cols: _layout_3d(path, cols))
     _check_whole(t, values, index, "a 3D point has all of X, Y and Z or none")
     return PointTable(path, values[:, index], tuple(names))
 
@@ -382,10 +457,16 @@ def read_dlt(path: str | Path, n_cameras: int | None = None) -> np.ndarray:
             if not cell:
                 raise TrialError(path, where, "empty cell: expected a DLT coefficient")
             if np.isnan(values[j]) and not missing[j]:
-                hint = " (a DLT file has no header row)" if not rows else ""
-                raise TrialError(path, where, f"not a number: {cell!r}{hint}")
+                if ";" in cell:
+                    hint = (
+                        " (the file seems to use ';' as delimiter; dfpipe reads commas or "
+                        "white space)"
+                    )
+                else:
+                    hint = " (a DLT file has no header row)" if not rows else ""
+                raise TrialError(path, where, f"not a number: {_q(cell)}{hint}")
             if not np.isfinite(values[j]):
-                raise TrialError(path, where, f"DLT coefficients must be finite, got {cell!r}")
+                raise TrialError(path, where, f"DLT coefficients must be finite, got {_q(cell)}")
         if rows and len(cells) != len(rows[0]):
             raise TrialError(
                 path,
@@ -463,16 +544,19 @@ def read_control(path: str | Path, n_cameras: int) -> tuple[np.ndarray, np.ndarr
     a point. Every row needs all of X, Y, Z.
     """
     path = Path(path)
-    t = _read_csv(path)
-    cols = t.cols
+    text = _read_text(path)
+    cols = _read_csv(path, header_only=True, text=text).cols
+    _check_columns(path, cols, "X,Y,Z,cam1_X,…")
     want = ["X", "Y", "Z"] + [f"cam{c + 1}_{ax}" for c in range(n_cameras) for ax in "XY"]
     if [c.upper() for c in cols] != [w.upper() for w in want]:
+        got = ",".join(cols[:6]) + (",…" if len(cols) > 6 else "")
         raise TrialError(
             path,
             "header",
             f"expected {len(want)} columns {','.join(want[:5])},… for {n_cameras} cameras, "
-            f"got {len(cols)}: {','.join(cols[:6])}{',…' if len(cols) > 6 else ''}",
+            f"got {len(cols)}: {_cut(got)}",
         )
+    t = _read_csv(path, text=text)
     values = _numbers(t)
     no_lab = np.isnan(values[:, :3])
     if no_lab.any():

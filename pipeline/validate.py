@@ -9,7 +9,11 @@ Every point file the trial names is read in full, by the readers the stages use
   run need (``MIN_FRAMES``; ``MIN_BODY_FRAMES`` when the body stage runs);
 - axis points, an anatomy file or a hang whose rows never show the points they are read
   for. A point is shown in a row when it is finite (3D files) or seen by two or more cameras
-  (2D files, as triangulation needs).
+  (2D files, as triangulation needs);
+- calibration data that cannot give a camera, by the rules the calibration stage applies
+  (``_check_control``, ``_check_wand``): too few control points for a camera, points that
+  are (nearly) coplanar, a camera that sees none; too few wand frames, a camera that never
+  sees the wand where another camera does.
 
 A smoothing window longer than the trial is a note, not an error: the smoother clamps the
 window to the trial (each fit then spans it all).
@@ -33,6 +37,13 @@ MIN_FRAMES = 2
 
 MIN_BODY_FRAMES = window_samples(0.0, 1.0, 1.0)
 """Fewest tracks frames when the body stage runs: the smallest LOWESS window (7 samples)."""
+
+NEAR_COPLANAR_RTOL = 1e-3
+"""Smallest/largest RMS extent of one camera's control points along their principal axes
+below which they are refused as (nearly) coplanar. ``calibrate_control`` refuses only exact
+degeneracy (1e-6). At 1e-3 a 200 mm target is 0.2 mm deep: at, say, 5 px/mm that depth moves
+its pixels by about 1 px, the digitising noise, so the DLT's depth coefficients would be set
+by the noise. Real calibration volumes are far from it (flydra's five cameras: 0.25–0.67)."""
 
 
 def _read(cfg: TrialConfig, path: Path, is_3d: bool) -> PointTable:
@@ -90,6 +101,91 @@ def _check_shown(
         raise TrialError(path, rows, f"no row shows points {listed} together; {what}")
 
 
+def _check_control(cfg: TrialConfig, path: Path, X: np.ndarray, uv: np.ndarray) -> None:
+    """Each camera must see enough control points, not (nearly) coplanar, to fit its DLT.
+
+    X : (N, 3) lab points; uv : (N, C, 2) px, NaN where a camera misses a point. A point is
+    usable by a camera that sees it with both coordinates (``calibrate_control``'s rule).
+    """
+    from dfpipe.calibration.control import _N_PARAMS  # the fit's parameters per model
+
+    distortion = cfg.calibration.distortion
+    n_min = _N_PARAMS[distortion] // 2 + 1  # as calibrate_control: one redundant equation
+    seen = np.isfinite(uv).all(axis=-1)  # (N, C)
+    for c, name in enumerate(cfg.cameras.names):
+        where = f"camera {name} (cam{c + 1}_X/Y)"
+        n = int(seen[:, c].sum())
+        if n == 0:
+            raise TrialError(path, where, "sees no control point (its cells are all empty or NaN)")
+        if n < n_min:
+            raise TrialError(
+                path,
+                where,
+                f"sees {n} control points; distortion={distortion!r} needs at least {n_min}",
+            )
+        Xc = X[seen[:, c]]
+        # RMS extent along each principal axis (singular values of the centred points / √n)
+        s = np.linalg.svd(Xc - Xc.mean(axis=0), compute_uv=False) / np.sqrt(n)
+        if s[0] == 0 or s[2] < NEAR_COPLANAR_RTOL * s[0]:
+            kind = "collinear" if s[1] < NEAR_COPLANAR_RTOL * s[0] else "coplanar"
+            raise TrialError(
+                path,
+                where,
+                f"the {n} control points it sees are (nearly) {kind}: RMS extents "
+                f"{s[0]:.3g}, {s[1]:.3g}, {s[2]:.3g} {cfg.units} along their principal axes; "
+                f"an 11-parameter DLT needs points spanning a volume (smallest/largest "
+                f"≥ {NEAR_COPLANAR_RTOL:g})",
+            )
+        if np.ptp(uv[seen[:, c], c], axis=0).max() == 0:
+            raise TrialError(path, where, f"all {n} pixels are the same point")
+
+
+def _check_wand(cfg: TrialConfig, tab: PointTable) -> None:
+    """The wand frames must be able to place every camera (``calibrate_wand``'s rules).
+
+    A frame is usable when each end is seen by two or more cameras; there must be
+    ``min_pair_frames`` of them, every camera must see a wand end in one, and some camera
+    pair must see both ends together in ``min_pair_frames`` of them (the initial pair).
+    """
+    from dfpipe.calibration.wand import WandOptions  # its minimums, not copies of them
+
+    need = WandOptions().min_pair_frames
+    names = cfg.cameras.names
+    F = tab.n_frames
+    rows = _rows(1, F)
+    seen = np.isfinite(tab.data).all(axis=-1)  # (F, 2 ends, C)
+    usable = (seen.sum(axis=2) >= 2).all(axis=1)
+    n = int(usable.sum())
+    if n < need:
+        raise TrialError(
+            tab.path,
+            rows,
+            f"{n} of {F} wand frames (rows) have each end seen by 2 or more cameras; a wand "
+            f"calibration needs at least {need}",
+        )
+    lonely = [names[c] for c in np.flatnonzero(~seen[usable].any(axis=(0, 1)))]
+    if lonely:
+        raise TrialError(
+            tab.path,
+            rows,
+            f"{'camera' if len(lonely) == 1 else 'cameras'} {', '.join(lonely)}: no wand end "
+            "seen in a frame where another camera also sees it (each end seen by 2 or more "
+            "cameras), so no calibration for it",
+        )
+    both = seen[usable].all(axis=1).astype(int)  # (n, C): the camera sees both ends
+    shared = both.T @ both
+    np.fill_diagonal(shared, -1)  # pairs of two cameras only
+    a, b = np.unravel_index(np.argmax(shared), shared.shape)
+    if shared[a, b] < need:
+        raise TrialError(
+            tab.path,
+            rows,
+            f"no camera pair sees both wand ends together in {need} or more frames (best: "
+            f"{names[a]} and {names[b]} in {shared[a, b]}); the first pair of the wand "
+            "calibration needs them",
+        )
+
+
 def _tracks_frames(cfg: TrialConfig, n: int) -> None:
     """Tracks with fewer frames than the stages that will run need."""
     # The body stage runs when the trial has a y-frame and an [anatomy] (stages/body.py);
@@ -135,9 +231,10 @@ def validate_trial(cfg: TrialConfig) -> list[str]:
         if cal.dlt is not None:
             read_dlt(cal.dlt, C)
         if cal.control is not None:
-            X, _ = read_control(cal.control, C)
+            X, uv = read_control(cal.control, C)
             if len(X) == 0:
                 raise TrialError(cal.control, None, "no control points: a header and no rows")
+            _check_control(cfg, cal.control, X, uv)
             notes.append(f"control: {len(X)} points")
         for key, path, want in (
             ("wand", cal.wand, 2),
@@ -156,6 +253,8 @@ def validate_trial(cfg: TrialConfig) -> list[str]:
                 )
             if want is None and tab.n_points < 2:
                 raise TrialError(path, "header", "a plumb line needs 2 or more points")
+            if key == "wand":
+                _check_wand(cfg, tab)
             if key == "axes":
                 roles = [
                     (f"[calibration] axes {r}", p + 1) for p, r in enumerate(("origin", "+x", "+y"))

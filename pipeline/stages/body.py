@@ -7,8 +7,10 @@ frame (``triangulation.lab_points``), and hands arrays to ``dfpipe.pipeline.body
 2. the centre of mass in the y-frame from the hangs, or ``com_in_yframe``;
 3. the raw per-frame pose (rigid fit of the template to the y-frame points);
 4. the wingbeat frequency when ``[trial] wingbeat_hz`` is absent (``wingbeat``), from the
-   wing markers in the y-frame (their motion relative to the body) or, without wings,
-   from the body's own oscillation (its angular velocity);
+   wing markers in the y-frame (their motion relative to the body) or, without wings or
+   when they give no estimate (every wing marker NaN, say; a warning and the summary's
+   ``wingbeat_wing_markers_failed`` say why), from the body's own oscillation (its angular
+   velocity);
 5. LOWESS over ``[smoothing] body_window`` wingbeats of the pose series → body.parquet.
 
 Skipped when the trial has no y-frame or no ``[anatomy]``. Without ``[center_of_mass]``
@@ -163,41 +165,72 @@ def measure(ctx: Context) -> Measured:
     return Measured(frames, time_s, pts, yframe, template, com_yframe, com_fit, R_LB, com, rms)
 
 
-def _wingbeat(ctx: Context, m: Measured) -> tuple[float, str, WingbeatEstimate | None]:
-    """The trial's wingbeat frequency, its source, and the estimate (when estimated)."""
+_FROM_WINGS = "wing markers relative to the body"
+_FROM_BODY = "the body's angular velocity"
+
+
+def _wing_motion(m: Measured, wing_pts: list[int]) -> np.ndarray:
+    """(F, M, 3) wing markers in the y-frame: the flapping without the flight's own motion."""
+    R_LY, t, _ = fit_rigid(m.template.yframe, m.yframe)
+    return np.einsum("fji,fkj->fki", R_LY, m.points[:, np.array(wing_pts) - 1] - t[:, None])
+
+
+def _body_rate(cfg: TrialConfig, m: Measured) -> np.ndarray:
+    """(F, 3) the body's angular velocity, rad/s, for the wingbeat of its oscillation.
+
+    Differentiating lifts the wingbeat above the manoeuvre. ω from the quaternion under a
+    light LOWESS that passes the whole band (0.8 periods of its top), so the noise above it
+    goes.
+    """
+    hi = min(BAND_HZ[1], 0.45 * cfg.fps)
+    n = 0.8 * cfg.fps / hi
+    q = continuous_quaternion(m.R_LB)
+    if n >= 7:
+        sm = lowess(q, 1.0 / cfg.fps, window_samples(0.8, cfg.fps, hi))
+        return omega_quaternion(sm.value, sm.d1)
+    return omega_quaternion(q[:-1], np.diff(q, axis=0) * cfg.fps)
+
+
+def _wingbeat(ctx: Context, m: Measured) -> tuple[float, str, WingbeatEstimate | None, str | None]:
+    """(Hz, source, estimate or None, why the wing markers gave no estimate or None).
+
+    ``[trial] wingbeat_hz`` when given; else estimated from the wing markers when the trial
+    has wings, and from the body's angular velocity without wings or when the wing markers
+    give no estimate (every wing marker NaN, say): a warning then says why, and the source
+    says "(the wing markers gave none)". TrialError when neither gives one.
+    """
     cfg = ctx.config
     if cfg.wingbeat_hz is not None:
-        return cfg.wingbeat_hz, "trial.toml", None
+        return cfg.wingbeat_hz, "trial.toml", None, None
     wing_pts = sorted(p for w in cfg.wings.values() for p in w.marker_names())
+    est, source, wings_failed = None, _FROM_WINGS, None
     if wing_pts:
-        # Wing markers in the y-frame: the flapping without the flight's own motion.
-        R_LY, t, _ = fit_rigid(m.template.yframe, m.yframe)
-        rel = np.einsum("fji,fkj->fki", R_LY, m.points[:, np.array(wing_pts) - 1] - t[:, None])
-        est, source = estimate_wingbeat(rel, cfg.fps), "wing markers relative to the body"
-    else:
-        # The body's oscillation, in its angular velocity: differentiating lifts the
-        # wingbeat above the manoeuvre. ω from the quaternion under a light LOWESS that
-        # passes the whole band (0.8 periods of its top), so the noise above it goes.
-        hi = min(BAND_HZ[1], 0.45 * cfg.fps)
-        n = 0.8 * cfg.fps / hi
-        q = continuous_quaternion(m.R_LB)
-        if n >= 7:
-            sm = lowess(q, 1.0 / cfg.fps, window_samples(0.8, cfg.fps, hi))
-            rate = omega_quaternion(sm.value, sm.d1)
-        else:
-            rate = omega_quaternion(q[:-1], np.diff(q, axis=0) * cfg.fps)
-        est, source = estimate_wingbeat(rate, cfg.fps), "the body's angular velocity"
+        est = estimate_wingbeat(_wing_motion(m, wing_pts), cfg.fps)
+        if not est:
+            wings_failed = est.reason
+            ctx.warn(
+                f"wingbeat: no estimate from the {_FROM_WINGS} ({wings_failed}); "
+                f"estimating it from {_FROM_BODY} instead"
+            )
+    if not est:  # no wings (None), or they gave no estimate
+        est, source = estimate_wingbeat(_body_rate(cfg, m), cfg.fps), _FROM_BODY
     if not est:
+        tried = f"from {_FROM_BODY}: {est.reason}"
+        if wings_failed is not None:
+            tried = f"from the {_FROM_WINGS} ({wings_failed}) nor {tried}"
         raise TrialError(
             cfg.toml_path,
             "[trial] wingbeat_hz",
-            f"absent, and it could not be estimated from {source}: {est.reason}; give it",
+            f"absent, and it could not be estimated {tried}; give it",
         )
+    how = f"estimated from {source}"
+    if wings_failed is not None:
+        how += " (the wing markers gave none)"
     ctx.progress(
-        f"wingbeat {est.hz:.3f} Hz estimated from {source} "
+        f"wingbeat {est.hz:.3f} Hz {how} "
         f"({est.explained:.0%} of the variance, {est.n_periods:.1f} wingbeats)"
     )
-    return est.hz, f"estimated from {source}", est
+    return est.hz, how, est, wings_failed
 
 
 def _table(m: Measured, k: BodyKinematics) -> pd.DataFrame:
@@ -245,7 +278,7 @@ def compute(ctx: Context) -> StageResult:
     cfg = ctx.config
     m = measure(ctx)
     n_missing = _pose_gap_warnings(ctx, m)
-    hz, hz_source, est = _wingbeat(ctx, m)
+    hz, hz_source, est, hz_fallback = _wingbeat(ctx, m)
     window = window_samples(cfg.body_window, cfg.fps, hz)
     kin = body_kinematics(m.R_LB, m.com, 1.0 / cfg.fps, window)
     df = _table(m, kin)
@@ -282,6 +315,8 @@ def compute(ctx: Context) -> StageResult:
         "omega_agree": {"abs_rad_s": angular.OMEGA_AGREE_ABS, "rel": angular.OMEGA_AGREE_REL},
         "mirrored_frames": int(np.count_nonzero(kin.mirrored)),
     }
+    if hz_fallback is not None:
+        summary["wingbeat_wing_markers_failed"] = hz_fallback
     if est is not None:
         summary["wingbeat_explained"] = round(est.explained, 4)
         summary["wingbeat_n_periods"] = round(est.n_periods, 2)

@@ -21,6 +21,7 @@ from dfpipe.pipeline.cli import main
 from dfpipe.pipeline.config import load_trial
 from dfpipe.pipeline.euler import matrix_to_zyx
 from dfpipe.pipeline.io import read_metadata
+from dfpipe.pipeline.pointfiles import read_xypts, write_xypts
 from dfpipe.pipeline.runner import Context
 from dfpipe.pipeline.smoothing import window_samples
 from dfpipe.pipeline.stages.body import COLUMNS, measure
@@ -314,6 +315,60 @@ def test_wingbeat_estimated_when_absent(noisy, tmp_path):
     body = next(e for e in man["stages"] if e["name"] == "body")
     assert body["summary"]["wingbeat_source"] == "estimated from the body's angular velocity"
     assert body["settled"]["wingbeat_hz"] == pytest.approx(35.0, rel=0.03)
+
+
+def test_wingbeat_falls_back_to_the_body_when_the_wing_markers_give_none(noisy, tmp_path, capsys):
+    # The audit's case: no wingbeat_hz, every wing marker NaN (e.g. wings not digitised yet).
+    trial, _ = noisy
+    t = _copy(trial, tmp_path / "nan-wings")
+    toml = (t / "trial.toml").read_text()
+    (t / "trial.toml").write_text(re.sub(r"\nwingbeat_hz = .*\n", "\n", toml))
+    cfg = load_trial(t)
+    tab = read_xypts(cfg.tracks, cfg.cameras.n)
+    data = tab.data.copy()
+    wing = sorted(p for w in cfg.wings.values() for p in w.marker_names())
+    data[:, np.array(wing) - 1] = np.nan
+    write_xypts(cfg.tracks, data, names=list(tab.names))
+    capsys.readouterr()
+    assert main(["run", str(t), "--stages", "body"]) == 0
+    err = capsys.readouterr().err
+    reason = "no series with at least half its samples"  # estimate_wingbeat's, for all NaN
+    assert (
+        f"wingbeat: no estimate from the wing markers relative to the body ({reason}); "
+        "estimating it from the body's angular velocity instead"
+    ) in err
+    assert "estimated from the body's angular velocity (the wing markers gave none)" in err
+    man = json.loads((t / "dfpipe" / "manifest.json").read_text())
+    body = next(e for e in man["stages"] if e["name"] == "body")
+    assert body["status"] == "run"
+    assert body["summary"]["wingbeat_source"] == (
+        "estimated from the body's angular velocity (the wing markers gave none)"
+    )
+    assert body["summary"]["wingbeat_wing_markers_failed"] == reason
+    # the same estimate as a trial without wings (test_wingbeat_estimated_when_absent)
+    assert body["settled"]["wingbeat_hz"] == pytest.approx(35.0, rel=0.03)
+
+
+def test_wingbeat_error_names_both_sources_when_neither_gives_one(noisy, tmp_path, capsys):
+    trial, _ = noisy
+    t = _copy(trial, tmp_path / "short")
+    toml = (t / "trial.toml").read_text()
+    (t / "trial.toml").write_text(re.sub(r"\nwingbeat_hz = .*\n", "\n", toml))
+    cfg = load_trial(t)
+    tab = read_xypts(cfg.tracks, cfg.cameras.n)
+    data = tab.data[:100].copy()  # 25 ms: under one wingbeat at 35 Hz
+    wing = sorted(p for w in cfg.wings.values() for p in w.marker_names())
+    data[:, np.array(wing) - 1] = np.nan
+    write_xypts(cfg.tracks, data, names=list(tab.names))
+    capsys.readouterr()
+    assert main(["run", str(t), "--quiet", "--stages", "body"]) == 2
+    err = capsys.readouterr().err
+    assert re.search(
+        r"trial\.toml: \[trial\] wingbeat_hz: absent, and it could not be estimated from the "
+        r"wing markers relative to the body \(no series with at least half its samples\) nor "
+        r"from the body's angular velocity: .*; give it",
+        err,
+    ), err
 
 
 # -- Immelmann ------------------------------------------------------------------------------

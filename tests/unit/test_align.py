@@ -68,7 +68,8 @@ def test_frame_from_axes_with_gravity_rejects_swapped_axis_points():
     down = [0, 0, -1.0]
     R, _ = align.frame_from_axes(o, [1.0, 0, 0.1], [0, 1.0, 0.1], down=down)
     np.testing.assert_allclose(R, np.eye(3), atol=1e-12)
-    with pytest.raises(ValueError, match=r"\+y point lies on the −y side"):
+    swapped = r"\+y point lies on the −y side.*or is \[cameras\] origin wrong"
+    with pytest.raises(ValueError, match=swapped):
         align.frame_from_axes(o, [0, 1.0, 0], [1.0, 0, 0], down=down)  # x and y swapped
 
 

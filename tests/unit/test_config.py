@@ -269,3 +269,36 @@ def test_trial_toml_byte_order_mark_is_accepted(tmp_path):
     p = tmp_path / "trial.toml"
     p.write_bytes(b"\xef\xbb\xbf" + p.read_bytes())
     assert load_trial(tmp_path).fps == 1000
+
+
+# --------------------------------------------------------------------------------------
+# the default name, and hang rows
+
+
+def test_default_name_is_the_folder_as_given_not_a_symlink_target(tmp_path, monkeypatch):
+    # The audit's case: roll-07 -> s_real, no [trial] name: the user named roll-07.
+    write_dlt_trial(tmp_path / "s_real")
+    (tmp_path / "roll-07").symlink_to(tmp_path / "s_real", target_is_directory=True)
+    cfg = load_trial(tmp_path / "roll-07")
+    assert cfg.name == "roll-07" and cfg.root == (tmp_path / "s_real").resolve()
+    assert load_trial(tmp_path / "roll-07" / "trial.toml").name == "roll-07"
+    assert load_trial(tmp_path / "s_real").name == "s_real"
+    monkeypatch.chdir(tmp_path / "s_real")
+    assert load_trial(".").name == "s_real" and load_trial("trial.toml").name == "s_real"
+    assert load_trial("../roll-07/").name == "roll-07"
+    # [trial] name wins over either
+    _edit(tmp_path / "s_real", "fps = 1000", 'name = "given"\nfps = 1000')
+    assert load_trial(tmp_path / "roll-07").name == "given"
+
+
+@pytest.mark.parametrize("frames", ["[0, 20]", "[1]", "[1.5, 3]"])
+def test_hang_frames_are_called_rows(tmp_path, frames):
+    write_dlt_trial(tmp_path, extra_toml=COM.replace("frames = [1, 5]", f"frames = {frames}"))
+    with pytest.raises(TrialError) as exc:
+        load_trial(tmp_path)
+    assert exc.value.path.name == "trial.toml"
+    assert exc.value.where == "[center_of_mass.hangs[0]] frames"
+    assert exc.value.message.startswith(
+        "must be [first, last], 2 rows of the centre-of-mass file (1-based integers), got"
+    )
+    assert "point" not in exc.value.message

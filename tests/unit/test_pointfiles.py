@@ -385,3 +385,102 @@ def test_a_quoted_header_reads_the_same_by_either_path(tmp_path):
     t = read_xypts(_write(tmp_path, quoted + "1,2,3,4\n"), 2)
     assert t.names == ("pt1",)
     np.testing.assert_array_equal(t.data[0, 0], [[1.0, 2.0], [3.0, 4.0]])
+
+
+# --- the header is checked first, and messages stay short ------------------------------------
+
+
+@pytest.mark.parametrize("kind", READERS)
+@pytest.mark.parametrize(("delim", "name"), [(";", "';'"), ("\t", "tab")])
+def test_another_delimiter_is_named_before_any_cell_is_read(tmp_path, kind, delim, name):
+    # Excel in many locales writes ';'; a tab-separated export reads as one wide column.
+    header, row, read = READERS[kind]
+    text = header.replace(",", delim) + (row.replace(",", delim) + "\n") * 3
+    path = _write(tmp_path, text)
+    with pytest.raises(TrialError) as exc:
+        read(path)
+    assert exc.value.path == path and exc.value.where == "header"
+    assert f"the file seems to use {name} as delimiter; dfpipe reads comma-separated" in str(exc)
+    assert len(exc.value.message) < 150  # not the whole header, nor the whole row
+
+
+def test_a_wide_semicolon_file_gives_a_short_header_message(tmp_path):
+    # The audit's file: 39 points × 3 cameras in one ';'-joined column (5,000 characters).
+    header = ";".join(f"pt{p}_cam{c}_{a}" for p in range(1, 40) for c in (1, 2, 3) for a in "XY")
+    row = ";".join(["512.25"] * 234)
+    path = _write(tmp_path, header + "\n" + row + "\n")
+    with pytest.raises(TrialError, match=r"f\.csv: header: one column 'pt1_cam1_X;pt1_cam1_Y;"
+                       r"[^']{0,30}…': the file seems to use ';' as delimiter") as exc:  # fmt: skip
+        read_xypts(path, 3)
+    assert len(str(exc.value)) < len(str(path)) + 160
+
+
+def test_the_header_is_checked_before_the_cells(tmp_path):
+    # a header for one camera in a three-camera trial, and text in every cell
+    path = _write(tmp_path, "pt1_cam1_X,pt1_cam1_Y\nabc,def\n")
+    with pytest.raises(TrialError, match=r"header: 2 columns for 1 points and 3 cameras"):
+        read_xypts(path, 3)
+    path = _write(tmp_path, "pt1_X,pt1_Y,pt1_W\nabc,1,2\n")
+    with pytest.raises(TrialError, match=r"column 3 'pt1_W': expected a header like pt1_X"):
+        read_xyz(path)
+    path = _write(tmp_path, "X,Y,Z,cam1_X\nabc,1,2,3\n")
+    with pytest.raises(TrialError, match=r"header: expected 5 columns"):
+        read_control(path, 1)
+
+
+@pytest.mark.parametrize(
+    ("kind", "header", "match"),
+    [
+        # the audit's cases: pt1_X written twice (pt1_Y renamed), a point name repeated
+        ("xyz", "pt1_X,pt1_X,pt1_Z", r"column 'pt1_X' appears twice \(columns 1 and 2\)"),
+        (
+            "xypts",
+            XY2.strip() + "," + XY2.strip(),
+            r"column 'pt1_cam1_X' appears twice \(columns 1 and 5\)",
+        ),
+        ("control", "X,Y,Z,cam1_X,cam1_X,cam2_X,cam2_Y", r"column 'cam1_X' appears twice"),
+        # the same coordinate spelled two ways
+        (
+            "xypts",
+            "pt1_cam1_X,pt1_cam1_Y,pt1_cam2_X,pt1_cam1_U",
+            r"columns 1 'pt1_cam1_X' and 4 'pt1_cam1_U' name the same coordinate",
+        ),
+        ("xyz", "pt1_X,pt1_Y,pt1_Z,pt1_x", r"columns 1 'pt1_X' and 4 'pt1_x' name the same"),
+    ],
+)
+def test_duplicate_columns_are_named_with_their_positions(tmp_path, kind, header, match):
+    _, _, read = READERS[kind]
+    n = header.count(",") + 1
+    path = _write(tmp_path, header + "\n" + ",".join(["1"] * n) + "\n")
+    with pytest.raises(TrialError, match=r"f\.csv: header: " + match):
+        read(path)
+
+
+def test_a_missing_header_row_is_named(tmp_path):
+    # the first line is data: many equal numbers would otherwise read as "appears twice"
+    path = _write(tmp_path, "1.5,NaN,NaN,NaN\n1,2,3,4\n")
+    with pytest.raises(
+        TrialError,
+        match=r"column 1 '1\.5': expected a header like pt1_cam1_X: the first line holds "
+        r"numbers \(is the header row missing\?\)",
+    ):
+        read_xypts(path, 2)
+
+
+def test_long_cell_texts_are_cut_in_messages(tmp_path):
+    long = "x" * 500
+    path = _write(tmp_path, XY2 + f"1,{long},3,4\n")
+    with pytest.raises(TrialError, match=r"not a number: 'x{39}…' \(missing is empty") as exc:
+        read_xypts(path, 2)
+    assert len(exc.value.message) < 100
+    with pytest.raises(TrialError, match=r"column 1 'y{39}…': expected a header like pt1_X"):
+        read_xyz(_write(tmp_path, "y" * 300 + ",pt1_Y,pt1_Z\n1,2,3\n"))
+
+
+def test_a_semicolon_dlt_file_is_named(tmp_path):
+    path = _write(tmp_path, "1.5;2.5;3.5\n" * 11)
+    with pytest.raises(
+        TrialError, match=r"line 1, column 1: not a number: '1\.5;2\.5;3\.5' \(the file seems "
+        r"to use ';' as delimiter"
+    ):  # fmt: skip
+        read_dlt(path)

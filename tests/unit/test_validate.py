@@ -319,3 +319,154 @@ def test_run_prints_the_notes_of_validation(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "note: [smoothing] wing_window = 2 wingbeats is 41 samples" in err
     assert "tracks:" not in err  # the inventory is validate's, not run's
+
+
+# --------------------------------------------------------------------------------------
+# 10. calibration data that cannot give a camera: refused by validate, as run would
+
+
+def _control_trial(folder, X, uv, distortion: str = "none"):
+    """A control-point trial (validation only) from X (N, 3) and uv (N, 3, 2), NaN unseen."""
+    write_dlt_trial(folder)
+    toml = folder / "trial.toml"
+    toml.write_text(
+        toml.read_text().replace(
+            "dlt = ", f'control = "control.csv"\ndistortion = "{distortion}"\n# dlt = '
+        )
+    )
+    header = "X,Y,Z," + ",".join(f"cam{c}_{a}" for c in (1, 2, 3) for a in "XY")
+    rows = np.concatenate([X, uv.reshape(len(X), 6)], axis=1)
+    (folder / "control.csv").write_text(
+        header + "\n" + "\n".join(",".join(f"{x:.6g}" for x in r) for r in rows) + "\n"
+    )
+
+
+def _control_points(n: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    return rng.uniform(0, 100, (n, 3)), rng.uniform(0, 1024, (n, 3, 2))
+
+
+@pytest.mark.parametrize(("distortion", "n_min"), [("none", 6), ("radial2", 8)])
+def test_too_few_control_points(tmp_path, capsys, distortion, n_min):
+    # calibrate_control's minimum: one equation more than the model's 11 or 15 parameters
+    _control_trial(tmp_path, *_control_points(n_min), distortion=distortion)
+    validate_trial(load_trial(tmp_path))
+    _control_trial(tmp_path, *_control_points(n_min - 1), distortion=distortion)
+    _fails(
+        tmp_path,
+        capsys,
+        rf"control\.csv: camera cam1 \(cam1_X/Y\): sees {n_min - 1} control points; "
+        rf"distortion='{distortion}' needs at least {n_min}",
+    )
+
+
+def test_a_control_point_counts_for_the_cameras_that_see_it(tmp_path, capsys):
+    X, uv = _control_points(8)
+    uv[:3, 1] = np.nan  # cam2 sees 5 of the 8
+    _control_trial(tmp_path, X, uv)
+    _fails(tmp_path, capsys, r"control\.csv: camera cam2 \(cam2_X/Y\): sees 5 control points")
+
+
+def test_a_camera_that_sees_no_control_point(tmp_path, capsys):
+    X, uv = _control_points(20)
+    uv[:, 2] = np.nan
+    _control_trial(tmp_path, X, uv)
+    _fails(
+        tmp_path,
+        capsys,
+        r"control\.csv: camera cam3 \(cam3_X/Y\): sees no control point \(its cells are all "
+        r"empty or NaN\)",
+    )
+
+
+@pytest.mark.parametrize(
+    ("depth", "kind"),
+    [
+        (0.0, "coplanar"),  # a flat target: the audit's case
+        (0.01, "coplanar"),  # 1e-4 of the width: calibrate_control's 1e-6 test lets it by
+        (None, "collinear"),
+    ],
+)
+def test_coplanar_control_points(tmp_path, capsys, depth, kind):
+    X, uv = _control_points(30)
+    if depth is None:
+        X[:, 1] = X[:, 2] = X[:, 0]
+    else:
+        X[:, 2] = np.random.default_rng(1).uniform(0, depth, len(X))
+    _control_trial(tmp_path, X, uv)
+    _fails(
+        tmp_path,
+        capsys,
+        rf"control\.csv: camera cam1 \(cam1_X/Y\): the 30 control points it sees are \(nearly\) "
+        rf"{kind}: RMS extents .* mm along their principal axes; an 11-parameter DLT needs "
+        r"points spanning a volume",
+    )
+
+
+@pytest.mark.parametrize("scale", [1.0, 1e-3, 1e3])
+def test_the_coplanarity_test_is_relative(tmp_path, capsys, scale):
+    # the same points in any unit get the same decision: a ratio of principal extents
+    X, uv = _control_points(30)
+    X[:, 2] = 50.0 + 0.2 * X[:, 2]  # 20 mm deep over 100 mm: a volume
+    _control_trial(tmp_path, X * scale, uv)
+    validate_trial(load_trial(tmp_path))
+    X[:, 2] = 50.0 + 1e-4 * X[:, 2]  # 10 µm deep: nearly flat
+    _control_trial(tmp_path, X * scale, uv)
+    _fails(tmp_path, capsys, r"control\.csv: camera cam1 .* \(nearly\) coplanar")
+
+
+def _wand(tmp_path):
+    return tmp_path / "calibration" / "wand_xypts.csv"
+
+
+def test_wand_with_too_few_usable_frames(tmp_path, capsys):
+    from dfpipe.calibration.wand import WandOptions
+
+    need = WandOptions().min_pair_frames  # calibrate_wand's minimum, not a copy
+    only_cam1 = [*range(2, 6), *range(8, 12)]  # each end then seen by cam1 alone
+    _wand_trial(tmp_path)
+    _nan_rows(_wand(tmp_path), range(need + 1, 41), only_cam1)
+    validate_trial(load_trial(tmp_path))  # rows 1…need: just enough
+    _nan_rows(_wand(tmp_path), range(need, need + 1), only_cam1)
+    _fails(
+        tmp_path,
+        capsys,
+        rf"wand_xypts\.csv: rows 1–40: {need - 1} of 40 wand frames \(rows\) have each end seen by "
+        rf"2 or more cameras; a wand calibration needs at least {need}",
+    )
+
+
+@pytest.mark.parametrize("keep", [None, range(0, 2)], ids=["all NaN", "cam1 only"])
+def test_wand_never_seen_by_two_cameras(tmp_path, capsys, keep):
+    _wand_trial(tmp_path)
+    cols = [c for c in range(12) if keep is None or c % 6 not in keep]
+    _nan_rows(_wand(tmp_path), range(1, 41), cols)
+    _fails(
+        tmp_path, capsys, r"wand_xypts\.csv: rows 1–40: 0 of 40 wand frames \(rows\) have each end"
+    )
+
+
+def test_a_camera_that_never_sees_the_wand_with_another(tmp_path, capsys):
+    _wand_trial(tmp_path)
+    # cam3 (columns 4, 5 and 10, 11) sees the wand only in rows 21–40, where no other does
+    _nan_rows(_wand(tmp_path), range(1, 21), [4, 5, 10, 11])
+    _nan_rows(_wand(tmp_path), range(21, 41), [0, 1, 2, 3, 6, 7, 8, 9])
+    _fails(
+        tmp_path,
+        capsys,
+        r"wand_xypts\.csv: rows 1–40: camera cam3: no wand end seen in a frame where another "
+        r"camera also sees it",
+    )
+
+
+def test_no_camera_pair_sees_both_wand_ends_together(tmp_path, capsys):
+    _wand_trial(tmp_path)
+    # end 1 seen by cam1 and cam2, end 2 by cam2 and cam3: every row usable, but only cam2
+    # ever sees both ends, so no pair gives a relative pose
+    _nan_rows(_wand(tmp_path), range(1, 41), [4, 5, 6, 7])
+    _fails(
+        tmp_path,
+        capsys,
+        r"wand_xypts\.csv: rows 1–40: no camera pair sees both wand ends together in 8 or more "
+        r"frames \(best: cam1 and cam2 in 0\)",
+    )
