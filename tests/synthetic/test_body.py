@@ -317,18 +317,24 @@ def test_wingbeat_estimated_when_absent(noisy, tmp_path):
     assert body["settled"]["wingbeat_hz"] == pytest.approx(35.0, rel=0.03)
 
 
-def test_wingbeat_falls_back_to_the_body_when_the_wing_markers_give_none(noisy, tmp_path, capsys):
-    # The audit's case: no wingbeat_hz, every wing marker NaN (e.g. wings not digitised yet).
-    trial, _ = noisy
-    t = _copy(trial, tmp_path / "nan-wings")
+def _without_wingbeat_and_wing_markers(trial, dest, frames: int | None = None):
+    """A copy of ``trial`` with no wingbeat_hz, every wing marker NaN, the first ``frames``."""
+    t = _copy(trial, dest)
     toml = (t / "trial.toml").read_text()
     (t / "trial.toml").write_text(re.sub(r"\nwingbeat_hz = .*\n", "\n", toml))
     cfg = load_trial(t)
     tab = read_xypts(cfg.tracks, cfg.cameras.n)
-    data = tab.data.copy()
+    data = tab.data[:frames].copy()
     wing = sorted(p for w in cfg.wings.values() for p in w.marker_names())
     data[:, np.array(wing) - 1] = np.nan
     write_xypts(cfg.tracks, data, names=list(tab.names))
+    return t
+
+
+def test_wingbeat_falls_back_to_the_body_when_the_wing_markers_give_none(noisy, tmp_path, capsys):
+    # The audit's case: no wingbeat_hz, every wing marker NaN (e.g. wings not digitised yet).
+    trial, _ = noisy
+    t = _without_wingbeat_and_wing_markers(trial, tmp_path / "nan-wings")
     capsys.readouterr()
     assert main(["run", str(t), "--stages", "body"]) == 0
     err = capsys.readouterr().err
@@ -351,15 +357,7 @@ def test_wingbeat_falls_back_to_the_body_when_the_wing_markers_give_none(noisy, 
 
 def test_wingbeat_error_names_both_sources_when_neither_gives_one(noisy, tmp_path, capsys):
     trial, _ = noisy
-    t = _copy(trial, tmp_path / "short")
-    toml = (t / "trial.toml").read_text()
-    (t / "trial.toml").write_text(re.sub(r"\nwingbeat_hz = .*\n", "\n", toml))
-    cfg = load_trial(t)
-    tab = read_xypts(cfg.tracks, cfg.cameras.n)
-    data = tab.data[:100].copy()  # 25 ms: under one wingbeat at 35 Hz
-    wing = sorted(p for w in cfg.wings.values() for p in w.marker_names())
-    data[:, np.array(wing) - 1] = np.nan
-    write_xypts(cfg.tracks, data, names=list(tab.names))
+    t = _without_wingbeat_and_wing_markers(trial, tmp_path / "short", frames=100)  # 25 ms
     capsys.readouterr()
     assert main(["run", str(t), "--quiet", "--stages", "body"]) == 2
     err = capsys.readouterr().err
