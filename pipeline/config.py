@@ -641,6 +641,14 @@ def _com(sec: _Section, root: Path, tracks_3d: bool, has_rig: bool) -> ComConfig
         if vertex > 3:
             raise hs.err("hang_from", f"must be a y-frame vertex 1, 2 or 3, got {vertex}")
         hangs.append(Hang(fr, vertex))
+    if len({h.hang_from for h in hangs}) < 2:
+        # Every hang line passes through its vertex: from one vertex only, they meet there,
+        # which says nothing about where the centre of mass is.
+        raise sec.err(
+            "hangs",
+            f"every hang is from vertex {hangs[0].hang_from}: their plumb lines all meet at "
+            "that vertex; hang from at least two different vertices",
+        )
     f_key = _file_key(sec, tracks_3d, has_rig)
     yframe = sec.points("yframe", 3) or (1, 2, 3)
     _distinct(sec.src, [("[center_of_mass] yframe", "[center_of_mass] yframe", p) for p in yframe])

@@ -302,3 +302,25 @@ def test_hang_frames_are_called_rows(tmp_path, frames):
         "must be [first, last], 2 rows of the centre-of-mass file (1-based integers), got"
     )
     assert "point" not in exc.value.message
+
+
+def test_hangs_from_one_vertex_only_are_refused(tmp_path):
+    # Their plumb lines meet at that vertex whatever the centre of mass (audit: a CoM silently
+    # placed at vertex 1 when every hang_from was 1).
+    import shutil
+    from pathlib import Path
+
+    from dfpipe.pipeline.config import load_trial
+    from dfpipe.pipeline.errors import TrialError
+
+    trial = tmp_path / "t"
+    shutil.copytree(Path(__file__).parents[2] / "data" / "sample_trial", trial,
+                    ignore=shutil.ignore_patterns("dfpipe"))  # fmt: skip
+    toml = trial / "trial.toml"
+    text = toml.read_text()
+    assert "hang_from = 2" in text and "hang_from = 3" in text
+    toml.write_text(
+        text.replace("hang_from = 2", "hang_from = 1").replace("hang_from = 3", "hang_from = 1")
+    )
+    with pytest.raises(TrialError, match=r"hangs.*every hang is from vertex 1"):
+        load_trial(trial)
