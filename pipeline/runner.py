@@ -221,6 +221,22 @@ def _remove_outputs(out_dir: Path, entry: Mapping[str, Any] | None) -> None:
         (out_dir / name).unlink(missing_ok=True)
 
 
+def _refresh(
+    manifest: dict[str, Any],
+    registry: Mapping[str, Stage],
+    entries: Mapping[str, dict[str, Any]],
+    previous: Mapping[str, dict[str, Any]],
+) -> None:
+    """The manifest's stage list and warnings from this run's entries; stages outside the
+    plan keep their last record, so the manifest describes the folder."""
+    manifest["stages"] = [
+        entries.get(n) or previous[n] for n in registry if n in entries or n in previous
+    ]
+    manifest["warnings"] = [
+        f"{e['name']}: {w}" for e in manifest["stages"] for w in e.get("warnings", [])
+    ]
+
+
 def _record_failure(
     out_dir: Path,
     manifest: dict[str, Any],
@@ -242,12 +258,7 @@ def _record_failure(
     for n in _downstream(registry, stage.name):
         _remove_outputs(out_dir, entries.pop(n, None) or previous.get(n))
         previous.pop(n, None)
-    manifest["stages"] = [
-        entries.get(n) or previous[n] for n in registry if n in entries or n in previous
-    ]
-    manifest["warnings"] = [
-        f"{e['name']}: {w}" for e in manifest["stages"] for w in e.get("warnings", [])
-    ]
+    _refresh(manifest, registry, entries, previous)
     manifest["failed"] = stage.name
     if out_dir.exists():
         write_json(out_dir / MANIFEST, manifest)
@@ -371,13 +382,7 @@ def run_trial(
                     _remove_outputs(out_dir, previous.pop(n))
                     manifest.setdefault("removed", []).append(n)
                     log(f"{n}: removed (it was built on the previous {stage.name}; run it again)")
-        # Stages outside this plan keep their last record, so the manifest describes the folder.
-        manifest["stages"] = [
-            entries.get(n) or previous[n] for n in registry if n in entries or n in previous
-        ]
-        manifest["warnings"] = [
-            f"{e['name']}: {w}" for e in manifest["stages"] for w in e.get("warnings", [])
-        ]
+        _refresh(manifest, registry, entries, previous)
         if entry["status"] != "skipped" or out_dir.exists():
             write_json(out_dir / MANIFEST, manifest)
     manifest["finished"] = datetime.now(UTC).isoformat(timespec="seconds")
