@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import shutil
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -15,8 +17,51 @@ from dfpipe.pipeline.synth import make_trial, write_trial
 DATA = Path(__file__).resolve().parents[2] / "data"
 
 
-def _files(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in root.rglob("*") if p.is_file()}
+def _files(root: Path) -> list[str]:
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+
+
+def _assert_same_numbers(a, b, where: str) -> None:
+    """Equal up to floating-point noise: the generator's numbers differ in the last digits
+    between CPUs and OpenBLAS kernels, so files are compared by value, never by bytes."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and sorted(a) == sorted(b), where
+        for k in a:
+            _assert_same_numbers(a[k], b[k], f"{where}.{k}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            _assert_same_numbers(x, y, f"{where}[{i}]")
+    elif isinstance(a, float) or isinstance(b, float):
+        assert b == pytest.approx(a, rel=1e-9, abs=1e-9, nan_ok=True), where
+    else:
+        assert a == b, where
+
+
+def _assert_same_file(new: Path, old: Path, decimals: int) -> None:
+    name = new.name
+    if name.endswith(".parquet"):
+        # Computed in double precision: agreement to ~1e-9 (relative) is what differs between
+        # machines; a generator change moves these by far more.
+        pd.testing.assert_frame_equal(
+            pd.read_parquet(new), pd.read_parquet(old), check_exact=False, rtol=1e-9, atol=1e-9
+        )
+    elif name.endswith(".csv"):
+        a = pd.read_csv(new, header=None if name == "dlt_coefs.csv" else 0)
+        b = pd.read_csv(old, header=None if name == "dlt_coefs.csv" else 0)
+        assert list(a.columns) == list(b.columns), name
+        # Point files are rounded to `decimals`: a last-digit difference before rounding can
+        # flip the rounded digit, so they agree to one unit of the last decimal.
+        atol = 1.01 * 10.0**-decimals if name != "dlt_coefs.csv" else 1e-9
+        np.testing.assert_allclose(
+            a.to_numpy(float), b.to_numpy(float), rtol=1e-9, atol=atol, err_msg=name
+        )
+    elif name.endswith(".json"):
+        _assert_same_numbers(json.loads(new.read_text()), json.loads(old.read_text()), name)
+    elif name.endswith(".toml"):
+        _assert_same_numbers(tomllib.loads(new.read_text()), tomllib.loads(old.read_text()), name)
+    else:
+        assert new.read_text() == old.read_text(), name
 
 
 def test_shipped_sample_is_what_make_sample_writes(tmp_path):
@@ -27,10 +72,10 @@ def test_shipped_sample_is_what_make_sample_writes(tmp_path):
     )
     for made, shipped in ((trial, DATA / "sample_trial"), (truth, DATA / "sample_trial-truth")):
         new = _files(made)
-        old = {k: v for k, v in _files(shipped).items() if not k.startswith("dfpipe/")}
-        assert sorted(new) == sorted(old)
-        stale = [name for name in new if new[name] != old[name]]
-        assert not stale, f"rerun python data/make_sample.py: {stale} differ"
+        old = [k for k in _files(shipped) if not k.startswith("dfpipe/")]
+        assert new == old
+        for name in new:
+            _assert_same_file(made / name, shipped / name, decimals=4)
 
 
 @pytest.fixture(scope="module")
