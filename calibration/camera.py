@@ -91,7 +91,9 @@ class Rig:
         """Lab points (..., 3) → measured pixels (..., C, 2)."""
         return np.stack([cam.project(X) for cam in self.cameras], axis=-2)
 
-    def triangulate(self, uv: np.ndarray, *, outlier_px: float | None = None) -> Triangulation:
+    def triangulate(
+        self, uv: np.ndarray, *, outlier_px: float | str | None = None
+    ) -> Triangulation:
         """Measured pixels (..., C, 2), NaN where unseen → lab points (see ``triangulate``)."""
         return triangulate(self.dlt, self.undistort(uv), outlier_px=outlier_px)
 

@@ -19,7 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Triangulation", "reprojection_distance", "triangulate"]
+from .dlt import project as project_dlt
+
+__all__ = ["AUTO", "Triangulation", "pixel_noise", "reprojection_distance", "triangulate"]
 
 
 @dataclass(frozen=True)
@@ -31,6 +33,9 @@ class Triangulation:
     n_cams : (...) int, cameras used (after any outlier drop).
     dropped : (...) int, index of the camera dropped as an outlier, −1 for none.
     reproj_px : (..., C) reprojection distance per camera used, NaN elsewhere.
+    thresholds_px : (C,) px, the scale of each camera's residuals in the outlier check: the
+        threshold of the absolute rule, or the estimated pixel noise σ_c of ``"auto"``;
+        None without the check.
     """
 
     xyz: np.ndarray
@@ -38,6 +43,7 @@ class Triangulation:
     n_cams: np.ndarray
     dropped: np.ndarray
     reproj_px: np.ndarray
+    thresholds_px: np.ndarray | None = None
 
     @property
     def n_dropped(self) -> int:
@@ -107,22 +113,186 @@ def reprojection_distance(L: np.ndarray, X: np.ndarray, uv: np.ndarray) -> np.nd
 
 
 def _residual(d: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """DLTdv residual over the cameras with w > 0; NaN with < 2 of them or where a used
+    camera's distance is not finite (no point: nothing to measure, not a perfect fit)."""
     n = w.sum(axis=-1)
-    ss = np.sum(np.where(w > 0, d, 0.0) ** 2, axis=-1)
+    used = w > 0
+    ss = np.sum(np.where(used, d, 0.0) ** 2, axis=-1)
+    bad = np.any(used & ~np.isfinite(d), axis=-1)
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(n >= 2, np.sqrt(ss / (2 * n - 3)), np.nan)
+        return np.where((n >= 2) & ~bad, np.sqrt(ss / (2 * n - 3)), np.nan)
 
 
-def triangulate(L: np.ndarray, uv: np.ndarray, *, outlier_px: float | None = None) -> Triangulation:
+# The default ("auto") outlier rule, scale-aware. A view's *deleted residual* e is its
+# offset from the projection of the point triangulated without it (cameras ≥ 3): a
+# displaced view shows its whole displacement there, whereas the all-camera point absorbs
+# part of it. Its covariance under Gaussian pixel noise (σ_c per camera) is
+# σ_c² I + J Cov(X₋c) Jᵀ, J the camera's projection Jacobian and Cov(X₋c) the sandwich
+# covariance of the linear DLT point from the other views, so m² = eᵀ Cov⁻¹ e is χ²(2)
+# whatever the camera's quality and the point's geometry. σ_c is estimated per camera from
+# the trial's own points (the median of m² is that of χ²(2)). A view is an outlier when
+# m > AUTO_K and |e| > AUTO_FLOOR_PX: P(m > 6) = e^(−18) ≈ 1.5e-8 per clean view, and the
+# floor keeps sub-pixel trials from dropping a view for a digitising error.
+AUTO = "auto"
+AUTO_K = 6.0
+AUTO_FLOOR_PX = 5.0
+_MEDIAN_CHI2_2 = 2.0 * np.log(2.0)
+_SIGMA_SAMPLE = 5_000  # points used to estimate σ_c (evenly spaced)
+_SCREEN = 0.6  # margin of the screen on the all-camera residuals (see triangulate)
+
+
+_PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # upper triangle of a 3×3
+_SYM = np.array([[0, 1, 2], [1, 3, 4], [2, 4, 5]])  # (i, j) → index in _PAIRS
+
+
+def _sym_inverse(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Batched inverse of symmetric 3×3 matrices given as 6 rows (upper triangle, (6, N)) by
+    the adjugate; returns (6, N) and a mask of the well-conditioned ones."""
+    a, b, c, d, e, f = n
+    adj = np.stack(
+        [d * f - e * e, c * e - b * f, b * e - c * d, a * f - c * c, b * c - a * e, a * d - b * b]
+    )
+    det = a * adj[0] + b * adj[1] + c * adj[2]
+    tr = a + d + f
+    ok = np.isfinite(det) & (np.abs(det) > 1e-14 * np.abs(tr) ** 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return adj / np.where(ok, det, np.nan), ok
+
+
+def _quad(ga: list, s: np.ndarray, gb: list) -> np.ndarray:
+    """gaᵀ S gb for 3-vectors ga, gb (lists of (N,) arrays) and S (6, N) symmetric."""
+    return sum(ga[i] * s[_SYM[i, j]] * gb[j] for i in range(3) for j in range(3))
+
+
+def _deleted_residuals(
+    L: np.ndarray, clean: np.ndarray, w: np.ndarray, rows: np.ndarray, sigma: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Deleted residuals of the points ``rows``: |e| (R, C) px and m (R, C), the
+    Mahalanobis length of e under pixel noise sigma (C,); NaN where a camera misses the
+    point, the point has < 3 views, or the other views give no point.
+
+    The covariance of the point from the other views is the sandwich N⁻¹ S N⁻¹ of the
+    linear DLT equations (rows a of camera j: N = Σ aᵀa, S = Σ (σ_j D_j)² aᵀa, D_j the
+    point's projective depth, since a·X − b = D_j (u_proj − u)); it reaches the deleted
+    camera through its projection Jacobian a_c / D_c. Component arithmetic on (N,) arrays.
+    """
+    C = L.shape[0]
+    e_px = np.full((rows.size, C), np.nan)
+    m = np.full((rows.size, C), np.nan)
+    for c in range(C):  # a loop over cameras, each vectorised over points
+        sub = np.flatnonzero((w[rows, c] > 0) & (w[rows].sum(axis=1) >= 3))
+        uv, wc = clean[rows[sub]], w[rows[sub]].copy()
+        wc[:, c] = 0.0
+        X = _solve(L, uv, wc)
+        info = np.zeros((6, sub.size))
+        meat = np.zeros((6, sub.size))
+        for j in range(C):
+            if j == c:
+                continue
+            scale = (sigma[j] * (X @ L[j, 8:11] + 1.0)) ** 2
+            for axis, off in ((0, 0), (1, 4)):
+                obs = uv[:, j, axis]
+                row = [(L[j, off + i] - obs * L[j, 8 + i]) * wc[:, j] for i in range(3)]
+                for k, (i, jj) in enumerate(_PAIRS):
+                    t = row[i] * row[jj]
+                    info[k] += t
+                    meat[k] += t * scale
+        inv, ok = _sym_inverse(info)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            proj = project_dlt(L[c], X)
+            den = X @ L[c, 8:11] + 1.0
+            # g = N⁻¹ Jᵀ per Jacobian row; then cov_e[a, b] = g_aᵀ S g_b.
+            g = []
+            for axis, off in ((0, 0), (1, 4)):
+                Jrow = [(L[c, off + i] - proj[:, axis] * L[c, 8 + i]) / den for i in range(3)]
+                g.append([sum(inv[_SYM[i, k]] * Jrow[k] for k in range(3)) for i in range(3)])
+
+            p = _quad(g[0], meat, g[0]) + sigma[c] ** 2
+            q = _quad(g[0], meat, g[1])
+            r = _quad(g[1], meat, g[1]) + sigma[c] ** 2
+        e = uv[:, c] - proj
+        det = p * r - q * q
+        ok &= np.isfinite(det) & (det > 0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            m2 = (r * e[:, 0] ** 2 - 2 * q * e[:, 0] * e[:, 1] + p * e[:, 1] ** 2) / det
+        e_px[sub[ok], c] = np.hypot(e[ok, 0], e[ok, 1])
+        m[sub[ok], c] = np.sqrt(m2[ok])
+    return e_px, m
+
+
+def pixel_noise(L: np.ndarray, clean: np.ndarray, w: np.ndarray, iterations: int = 4) -> np.ndarray:
+    """Robust per-camera pixel noise σ_c (C,) px from the points seen by ≥ 3 cameras.
+
+    Fixed point of σ_c ← σ_c · sqrt(median m_c² / median χ²(2)) on up to
+    ``_SIGMA_SAMPLE`` evenly spaced points; NaN for a camera without such views.
+    """
+    C = L.shape[0]
+    rows = np.flatnonzero(w.sum(axis=1) >= 3)
+    if rows.size > _SIGMA_SAMPLE:
+        rows = rows[np.linspace(0, rows.size - 1, _SIGMA_SAMPLE).astype(int)]
+    sigma = np.ones(C)
+    for _ in range(iterations):
+        _, m = _deleted_residuals(L, clean, w, rows, sigma)
+        for c in range(C):
+            ok = np.isfinite(m[:, c])
+            if ok.any():
+                sigma[c] *= np.sqrt(np.median(m[ok, c] ** 2) / _MEDIAN_CHI2_2)
+            else:
+                sigma[c] = np.nan
+    return sigma
+
+
+def _drop_one(
+    L: np.ndarray,
+    clean: np.ndarray,
+    w: np.ndarray,
+    rows: np.ndarray,
+    candidates: np.ndarray,
+    thr: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For the points ``rows``, the candidate camera (``candidates`` (R, C) bool) whose
+    removal leaves the smallest residual, distances in units of each camera's threshold
+    ``thr`` (C,). Returns that camera (−1: no candidate leaves a point), the point (R, 3)
+    and the distances (R, C) without it."""
+    C = L.shape[0]
+    best_res = np.full(rows.size, np.inf)
+    best_X = np.full((rows.size, 3), np.nan)
+    best_d = np.full((rows.size, C), np.nan)
+    best_c = np.full(rows.size, -1)
+    for c in range(C):
+        wc = w[rows].copy()
+        wc[:, c] = 0.0
+        Xc = _solve(L, clean[rows], wc)
+        dc = np.where(wc > 0, reprojection_distance(L, Xc, clean[rows]), np.nan)
+        rc = _residual(dc / thr, wc)
+        better = candidates[:, c] & np.isfinite(rc) & (rc < best_res)
+        best_res[better] = rc[better]
+        best_X[better] = Xc[better]
+        best_d[better] = dc[better]
+        best_c[better] = c
+    return best_c, best_X, best_d
+
+
+def triangulate(
+    L: np.ndarray, uv: np.ndarray, *, outlier_px: float | str | None = None
+) -> Triangulation:
     """Triangulate points from C DLT cameras.
 
     Parameters
     ----------
     L : shape (C, 11), DLT coefficients.
     uv : shape (..., C, 2), undistorted pixels in the coefficients' origin; NaN = not seen.
-    outlier_px : with ≥ 3 cameras, a point whose worst reprojection distance exceeds this
-        is re-triangulated without each camera in turn, and the camera whose removal leaves
-        the smallest residual is dropped (one camera at most). None: never drop.
+    outlier_px : the outlier rule, for points seen by ≥ 3 cameras; one camera at most is
+        dropped per point, the candidate whose removal leaves the smallest residual
+        (distances in units of each camera's threshold; a removal that leaves no point
+        never wins).
+        ``"auto"``: a view is a candidate when its deleted residual (from the point
+        triangulated without it) exceeds ``AUTO_K`` standard deviations (Mahalanobis,
+        with each camera's pixel noise estimated from these points, ``pixel_noise``) and
+        ``AUTO_FLOOR_PX`` pixels.
+        A number (px): today's absolute rule: a point whose worst all-camera reprojection
+        distance exceeds it has every seen camera as a candidate.
+        None: never drop.
 
     Returns
     -------
@@ -135,6 +305,9 @@ def triangulate(L: np.ndarray, uv: np.ndarray, *, outlier_px: float | None = Non
         raise ValueError(
             f"expected L of shape (C, 11) and uv of shape (..., C, 2); got {L.shape} and {uv.shape}"
         )
+    if not (outlier_px is None or outlier_px == AUTO):
+        if isinstance(outlier_px, str) or not float(outlier_px) > 0:
+            raise ValueError(f"outlier_px must be > 0, {AUTO!r} or None; got {outlier_px!r}")
     lead = uv.shape[:-2]
     flat = uv.reshape(-1, C, 2)
     w = np.isfinite(flat).all(axis=-1).astype(float)
@@ -143,34 +316,36 @@ def triangulate(L: np.ndarray, uv: np.ndarray, *, outlier_px: float | None = Non
     d = np.where(w > 0, reprojection_distance(L, X, clean), np.nan)
     dropped = np.full(flat.shape[0], -1)
 
+    thr = None
     if outlier_px is not None and C >= 3:
-        worst = np.nanmax(np.where(np.isfinite(d), d, -np.inf), axis=1)
-        bad = np.flatnonzero((w.sum(axis=1) >= 3) & (worst > outlier_px))
-        if bad.size:
-            best_res = np.full(bad.size, np.inf)
-            best_X = X[bad].copy()
-            best_d = d[bad].copy()
-            best_c = np.full(bad.size, -1)
-            for c in range(C):
-                wc = w[bad].copy()
-                seen = wc[:, c] > 0
-                wc[:, c] = 0.0
-                Xc = _solve(L, clean[bad], wc)
-                dc = np.where(wc > 0, reprojection_distance(L, Xc, clean[bad]), np.nan)
-                rc = _residual(np.nan_to_num(dc), wc)
-                better = seen & np.isfinite(rc) & (rc < best_res)
-                best_res[better] = rc[better]
-                best_X[better] = Xc[better]
-                best_d[better] = dc[better]
-                best_c[better] = c
+        many = w.sum(axis=1) >= 3
+        if outlier_px == AUTO:
+            sigma = pixel_noise(L, clean, w)
+            # Screen: a view's m² is (nearly) the drop in the point's σ-normalised sum of
+            # squares when it is left out, so only points whose sum exceeds (a margin
+            # under) AUTO_K² can hold an outlier (a few per cent of clean points).
+            q = np.nansum(np.where(w > 0, d / np.fmax(np.nan_to_num(sigma), 1e-9), 0.0) ** 2, 1)
+            screen = np.flatnonzero(many & ~(q <= (_SCREEN * AUTO_K) ** 2))
+            e_px, m = _deleted_residuals(L, clean, w, screen, np.nan_to_num(sigma))
+            candidates = np.zeros(w.shape, bool)
+            candidates[screen] = (np.nan_to_num(m) > AUTO_K) & (np.nan_to_num(e_px) > AUTO_FLOOR_PX)
+            thr = np.where(np.isfinite(sigma), np.fmax(sigma, 1e-9), np.inf)  # units of σ_c
+        else:
+            thr = np.full(C, float(outlier_px))
+            # A non-finite distance (no point from the solve) is beyond any threshold.
+            over = (w > 0) & ~(np.where(np.isfinite(d), d, np.inf) <= thr)
+            candidates = over.any(axis=1, keepdims=True) & (w > 0)
+        rows = np.flatnonzero(many & candidates.any(axis=1))
+        if rows.size:
+            best_c, best_X, best_d = _drop_one(L, clean, w, rows, candidates[rows], thr)
             take = best_c >= 0
-            X[bad[take]] = best_X[take]
-            d[bad[take]] = best_d[take]
-            w[bad[take], best_c[take]] = 0.0
-            dropped[bad[take]] = best_c[take]
+            X[rows[take]] = best_X[take]
+            d[rows[take]] = best_d[take]
+            w[rows[take], best_c[take]] = 0.0
+            dropped[rows[take]] = best_c[take]
 
     n = w.sum(axis=1).astype(int)
-    res = _residual(np.nan_to_num(d), w)
+    res = _residual(d, w)
     X[n < 2] = np.nan
     return Triangulation(
         xyz=X.reshape(lead + (3,)),
@@ -178,4 +353,5 @@ def triangulate(L: np.ndarray, uv: np.ndarray, *, outlier_px: float | None = Non
         n_cams=n.reshape(lead),
         dropped=dropped.reshape(lead),
         reproj_px=d.reshape(lead + (C,)),
+        thresholds_px=thr,
     )

@@ -137,7 +137,7 @@ class TrialConfig:
     body_window: float = 0.8
     wing_window: float = 0.4
     smooth_wing_markers: bool = False
-    outlier_px: float | None = 3.0
+    outlier_px: float | str | None = "auto"  # px, "auto" (scale-aware) or None (never drop)
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     @property
@@ -467,8 +467,15 @@ def parse_trial(raw: dict, root: Path, src: Path, default_name: str | None = Non
         kw["smooth_wing_markers"] = flag
     if top.has("triangulation"):
         tri = _Section(src, "triangulation", raw["triangulation"], ("outlier_px",))
-        v = tri.get("outlier_px", 3.0)
-        kw["outlier_px"] = None if v is False else tri.number("outlier_px", positive=True)
+        v = tri.get("outlier_px", "auto")
+        if v is False:
+            kw["outlier_px"] = None
+        elif v == "auto":
+            kw["outlier_px"] = "auto"
+        elif isinstance(v, str) or v is True:
+            raise tri.err("outlier_px", f'must be "auto", false or a number of px, got {v!r}')
+        else:
+            kw["outlier_px"] = tri.number("outlier_px", positive=True)
 
     cfg = TrialConfig(**kw)
     _check_point_numbers(cfg, src)

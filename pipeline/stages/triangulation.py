@@ -12,6 +12,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from dfpipe.calibration.triangulate import AUTO, AUTO_FLOOR_PX, AUTO_K
+
 from ..config import TrialConfig
 from ..pointfiles import read_xypts, read_xyz
 from ..runner import Context, Stage, StageResult, Table
@@ -72,6 +74,25 @@ def _gap_warnings(ctx: Context, seen: np.ndarray, names: list[str], limit: int =
         ctx.warn(f"… and {count - limit} more markers with gaps")
 
 
+def dltdv_texts(xyz: np.ndarray, residual_px: np.ndarray) -> dict[str, str]:
+    """DLTdv 8's xyzpts.csv and xyzres.csv of (F, P, 3) points and (F, P) residuals.
+
+    Headers ``pt1_X,pt1_Y,pt1_Z,…`` and ``pt1_dltres,…`` in point order, one row per frame,
+    ``NaN`` where missing (as DLTdv writes); floats at full (round-trip) precision.
+    """
+    F, P, _ = xyz.shape
+    pts = pd.DataFrame(
+        xyz.reshape(F, 3 * P), columns=[f"pt{p}_{a}" for p in range(1, P + 1) for a in "XYZ"]
+    )
+    res = pd.DataFrame(
+        residual_px.reshape(F, P), columns=[f"pt{p}_dltres" for p in range(1, P + 1)]
+    )
+    return {
+        "xyzpts.csv": pts.to_csv(index=False, na_rep="NaN", lineterminator="\n"),
+        "xyzres.csv": res.to_csv(index=False, na_rep="NaN", lineterminator="\n"),
+    }
+
+
 def lab_points(ctx: Context, path: Path, is_3d: bool) -> tuple[np.ndarray, tuple[str, ...]]:
     """The points of one trial file in the lab frame: (N, P, 3) and the P point labels.
 
@@ -97,7 +118,8 @@ def compute(ctx: Context) -> StageResult:
         df["dropped_cam"] = pd.array([None] * len(df), dtype="string")
         summary = {"source": "3D track file", "frames": pts.n_frames, "points": pts.n_points}
         units = {**UNITS_2D, **dict.fromkeys("xyz", cfg.units)}
-        return StageResult({"points3d.parquet": Table(df, units)}, summary=summary)
+        texts = dltdv_texts(pts.data, np.full(pts.data.shape[:2], np.nan))
+        return StageResult({"points3d.parquet": Table(df, units)}, summary=summary, texts=texts)
 
     rig = load_rig(ctx)
     pts = read_xypts(cfg.tracks, cfg.cameras.n)
@@ -115,22 +137,35 @@ def compute(ctx: Context) -> StageResult:
 
     named = cfg.marker_names()
     names = [named.get(p + 1, pts.names[p]) for p in range(pts.n_points)]
-    _gap_warnings(ctx, tri.n_cams >= 2, names)
+    _gap_warnings(ctx, np.isfinite(tri.xyz).all(axis=-1), names)
     per_cam = np.bincount(dropped[dropped >= 0], minlength=cfg.cameras.n)
     if tri.n_dropped:
         ctx.progress(f"{tri.n_dropped} outlier camera observations dropped")
     valid = np.isfinite(tri.residual_px)
+    ok3d = np.isfinite(tri.xyz).all(axis=-1)
     summary = {
         "frames": pts.n_frames,
         "points": pts.n_points,
-        "triangulated": int(np.count_nonzero(tri.n_cams >= 2)),
-        "not_triangulated": int(np.count_nonzero(tri.n_cams < 2)),
+        "triangulated": int(np.count_nonzero(ok3d)),
+        "not_triangulated": int(np.count_nonzero(~ok3d)),
         "outlier_drops": tri.n_dropped,
         "outlier_drops_per_camera": dict(zip(cfg.cameras.names, per_cam.tolist(), strict=True)),
         "residual_px_median": float(np.median(tri.residual_px[valid])) if valid.any() else None,
     }
+    if tri.thresholds_px is not None:
+        summary["outlier_threshold_px"] = dict(
+            zip(cfg.cameras.names, np.round(tri.thresholds_px, 4).tolist(), strict=True)
+        )
     units = {**UNITS_2D, **dict.fromkeys("xyz", cfg.units)}
-    return StageResult({"points3d.parquet": Table(df, units)}, summary=summary)
+    texts = dltdv_texts(tri.xyz, tri.residual_px)
+    return StageResult({"points3d.parquet": Table(df, units)}, summary=summary, texts=texts)
+
+
+def _outlier_rule(outlier_px: float | str | None) -> dict | None:
+    """The constants behind ``"auto"`` (so that a change of them reruns the stage)."""
+    if outlier_px != AUTO:
+        return None
+    return {"k_median": AUTO_K, "floor_px": AUTO_FLOOR_PX}
 
 
 def _inputs(cfg: TrialConfig) -> list:
@@ -140,6 +175,7 @@ def _inputs(cfg: TrialConfig) -> list:
 def _params(cfg: TrialConfig) -> dict:
     return {
         "outlier_px": cfg.outlier_px,
+        "outlier_rule": _outlier_rule(cfg.outlier_px),
         "fps": cfg.fps,
         "first_frame": cfg.first_frame,
         "marker_names": {str(k): v for k, v in sorted(cfg.marker_names().items())},
@@ -152,9 +188,9 @@ def _skip(cfg: TrialConfig) -> str | None:
 
 
 STAGE = Stage(
-    version=2,
+    version=3,
     name="triangulation",
-    outputs=("points3d.parquet",),
+    outputs=("points3d.parquet", "xyzpts.csv", "xyzres.csv"),
     compute=compute,
     inputs=_inputs,
     params=_params,

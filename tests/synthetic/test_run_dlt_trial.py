@@ -40,7 +40,7 @@ def test_points3d_recover_truth(tmp_path, origin):
     assert (pts["n_cams"] == 3).all() and pts["residual_px"].max() < 1e-6
     meta = io.read_metadata(out / "points3d.parquet")
     assert meta["stage"] == "triangulation" and meta["units"]["x"] == "mm"
-    assert meta["params"]["outlier_px"] == 3.0
+    assert meta["params"]["outlier_px"] == "auto"
     cal = pd.read_parquet(out / "calibration.parquet")
     assert list(cal["camera"]) == ["cam1", "cam2", "cam3"]
     assert cal["reproj_rms_px"].max() < 1e-6 and (cal["n_points"] == 48).all()

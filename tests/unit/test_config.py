@@ -24,7 +24,7 @@ def test_minimal_dlt_trial_loads(tmp_path):
     assert cfg.calibration.source == "dlt"
     assert cfg.tracks == tmp_path.resolve() / "tracks_xypts.csv"
     assert cfg.marker_names() == {1: "yframe1", 2: "yframe2", 3: "yframe3"}
-    assert cfg.name == tmp_path.name and cfg.outlier_px == 3.0
+    assert cfg.name == tmp_path.name and cfg.outlier_px == "auto"
 
 
 @pytest.mark.parametrize(
@@ -324,3 +324,18 @@ def test_hangs_from_one_vertex_only_are_refused(tmp_path):
     )
     with pytest.raises(TrialError, match=r"hangs.*every hang is from vertex 1"):
         load_trial(trial)
+
+
+@pytest.mark.parametrize(
+    ("value", "expected"), [('"auto"', "auto"), ("false", None), ("7.5", 7.5), ("4", 4.0)]
+)
+def test_outlier_px_takes_auto_false_or_pixels(tmp_path, value, expected):
+    write_dlt_trial(tmp_path, extra_toml=f"[triangulation]\noutlier_px = {value}\n")
+    assert load_trial(tmp_path).outlier_px == expected
+
+
+@pytest.mark.parametrize("value", ['"Auto"', "true", "0", "-3"])
+def test_outlier_px_refuses_other_values(tmp_path, value):
+    write_dlt_trial(tmp_path, extra_toml=f"[triangulation]\noutlier_px = {value}\n")
+    with pytest.raises(TrialError, match=r"\[triangulation\] outlier_px: must be"):
+        load_trial(tmp_path)
