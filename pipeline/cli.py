@@ -1,8 +1,9 @@
 """The ``dfpipe`` command line: a thin layer over the library.
 
-    dfpipe run TRIAL [--out DIR] [--force] [--stages a,b]
+    dfpipe run TRIAL [--out DIR] [--force] [--stages a,b] [--report]
     dfpipe validate TRIAL
     dfpipe export-dlt TRIAL FILE [--out DIR]
+    dfpipe report TRIAL [--out DIR]
     dfpipe synth OUT [--preset small-arena|large-arena] [--seed N] [...]
     dfpipe bench angular-velocity [--repeats 500] [--seed N] [--out DIR]
 
@@ -18,7 +19,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from . import __version__
-from .errors import TrialError
+from .errors import MissingExtra, TrialError
 
 __all__ = ["main"]
 
@@ -75,6 +76,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
             print(f"  wings: stroke planes {planes}")
     if manifest["warnings"]:
         print(f"  {len(manifest['warnings'])} warnings (see manifest.json)")
+    if args.report:
+        from .report import write_trial_report
+
+        print(f"  report → {write_trial_report(cfg.root, out_dir)}")
     return 0
 
 
@@ -127,6 +132,13 @@ def _cmd_export_dlt(args: argparse.Namespace) -> int:
     print(f"DLT coefficients of {len(df)} cameras ({cams}, in that column order) → {args.file}")
     if "k1" in df.columns and df["k1"].notna().any():
         print("  note: the lens distortion (k1, k2) of calibration.parquet is not in a DLT file")
+    return 0
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    from .report import write_trial_report
+
+    print(f"report → {write_trial_report(args.target, args.out)}")
     return 0
 
 
@@ -183,6 +195,11 @@ def build_parser() -> argparse.ArgumentParser:
         "stages run or are reused as needed); default: all",
     )
     r.add_argument("--quiet", action="store_true", help="no progress messages on stderr")
+    r.add_argument(
+        "--report",
+        action="store_true",
+        help="write the QA page report.html after the stages (needs dfpipe[report])",
+    )
     r.set_defaults(func=_cmd_run)
 
     v = sub.add_parser(
@@ -206,6 +223,17 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("file", help="the coefficient file to write (CSV)")
     x.add_argument("--out", help="the trial's output folder, if not TRIAL/dfpipe")
     x.set_defaults(func=_cmd_export_dlt)
+
+    q = sub.add_parser(
+        "report",
+        help="write the QA page (report.html) of a trial",
+        description="Write report.html beside a trial's tables: one self-contained page with "
+        "the reprojection errors, residuals and gaps, rigid distances, flight path, body and "
+        "wing angles and stroke planes. Needs matplotlib: pip install 'dfpipe[report]'.",
+    )
+    q.add_argument("target", help="the trial folder (holds trial.toml), or its output folder")
+    q.add_argument("--out", help="the trial's output folder, if not TRIAL/dfpipe")
+    q.set_defaults(func=_cmd_report)
 
     s = sub.add_parser(
         "synth",
@@ -258,6 +286,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except TrialError as exc:
         print(f"dfpipe: error: {exc}", file=sys.stderr)
         return 2
+    except MissingExtra as exc:
+        # An optional extra that is not installed (e.g. matplotlib for `report`): one line
+        # saying what to install, not a traceback.
+        print(f"dfpipe: error: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("dfpipe: interrupted (outputs written so far are complete)", file=sys.stderr)
         return 130

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["TrialError"]
+__all__ = ["MissingExtra", "TrialError"]
 
 
 class TrialError(Exception):
@@ -23,3 +23,8 @@ class TrialError(Exception):
             parts.append(where)
         parts.append(message)
         super().__init__(": ".join(parts))
+
+
+class MissingExtra(RuntimeError):
+    """An optional dependency (a ``dfpipe[extra]``) is needed and not installed; the message
+    says what to install. The CLI prints it and exits with 1."""

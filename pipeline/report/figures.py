@@ -1,0 +1,119 @@
+"""matplotlib figures of the report, each returned as a base64 PNG for an <img> tag.
+
+matplotlib is the optional extra ``dfpipe[report]`` and is imported here only. Figures are
+made with ``matplotlib.figure.Figure`` and the Agg canvas directly (no pyplot): no global
+state, no GUI backend, nothing left open between figures.
+"""
+
+from __future__ import annotations
+
+import base64
+import io
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from ..errors import MissingExtra
+
+__all__ = ["Figure", "MissingMatplotlib", "figure", "png_base64", "require_matplotlib"]
+
+INSTALL_HINT = "the report needs matplotlib: pip install 'dfpipe[report]'"
+DPI = 90
+COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#17becf")
+
+
+class MissingMatplotlib(MissingExtra):
+    """matplotlib, the extra ``dfpipe[report]``, is not installed."""
+
+
+def require_matplotlib() -> None:
+    """Raise MissingMatplotlib with the install command when matplotlib is absent."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError as exc:
+        raise MissingMatplotlib(INSTALL_HINT) from exc
+
+
+def Figure(width: float, height: float):
+    """A new matplotlib Figure (inches) on an Agg canvas.
+
+    No layout engine: constrained layout measured every tick label and took two thirds of
+    the report's time; the fixed margins of ``figure`` are enough for these plots.
+    """
+    require_matplotlib()
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure as _Figure
+
+    fig = _Figure(figsize=(width, height), dpi=DPI)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def figure(
+    nrows: int,
+    ncols: int,
+    width: float,
+    height: float,
+    *,
+    left: float = 0.75,
+    right: float = 0.15,
+    top: float = 0.3,
+    bottom: float = 0.5,
+    hspace: float = 0.35,
+    wspace: float = 0.25,
+    **kw,
+):
+    """(fig, axes array (nrows, ncols)) with shared defaults; margins in inches."""
+    fig = Figure(width, height)
+    grid = dict(
+        left=left / width,
+        right=1 - right / width,
+        top=1 - top / height,
+        bottom=bottom / height,
+        hspace=hspace,
+        wspace=wspace,
+    )
+    axes = fig.subplots(nrows, ncols, squeeze=False, gridspec_kw=grid, **kw)
+    from matplotlib.ticker import MaxNLocator
+
+    for ax in axes.flat:
+        ax.grid(True, lw=0.4, alpha=0.5)
+        ax.tick_params(labelsize=8)
+        # Few ticks: drawing tick objects is most of the time of a many-panel figure.
+        ax.xaxis.set_major_locator(MaxNLocator(5))
+        ax.yaxis.set_major_locator(MaxNLocator(3))
+    return fig, axes
+
+
+def png_base64(fig) -> str:
+    """The figure as a base64 PNG (no data: prefix)."""
+    buf = io.BytesIO()
+    # Light compression: level 6 (the default) took a quarter of the report's time for
+    # pages 30 % smaller.
+    fig.savefig(buf, format="png", dpi=DPI, pil_kwargs={"compress_level": 1})
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def lines(
+    ax,
+    t: np.ndarray,
+    series: Mapping[str, np.ndarray],
+    *,
+    styles: Sequence[Mapping] | None = None,
+) -> None:
+    """One line per series over t (NaN breaks a line, so gaps show as gaps)."""
+    for i, (label, y) in enumerate(series.items()):
+        st = dict(styles[i]) if styles else {}
+        st.setdefault("color", COLORS[i % len(COLORS)])
+        st.setdefault("lw", 0.9)
+        ax.plot(t, y, label=label, **st)
+
+
+def shade(ax, t: np.ndarray, mask: np.ndarray, *, color: str, label: str) -> None:
+    """Shade the spans of t where mask is True (e.g. mirrored Euler branch)."""
+    if not np.any(mask):
+        return
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    starts, stops = np.flatnonzero(d == 1), np.flatnonzero(d == -1) - 1
+    for k, (a, b) in enumerate(zip(starts, stops, strict=True)):
+        ax.axvspan(t[a], t[b], color=color, alpha=0.15, lw=0, label=label if k == 0 else None)

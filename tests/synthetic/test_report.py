@@ -1,0 +1,227 @@
+"""`dfpipe report`: the QA page of a synthetic trial, read by a browser and against truth."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from dfpipe.pipeline.cli import main
+from dfpipe.pipeline.pointfiles import read_xypts
+from dfpipe.pipeline.synth import make_trial, write_trial
+
+pytest.importorskip("matplotlib")
+
+NOISE_PX = 0.4
+
+
+def page_data(page: Path) -> dict:
+    """The plotted series embedded in a report page."""
+    m = re.search(
+        r'<script type="application/json" id="dfpipe-data">(.*?)</script>', page.read_text(), re.S
+    )
+    assert m, "no embedded data"
+    return json.loads(m.group(1).replace("<\\/", "</"))
+
+
+def save_screenshot_dir(tmp: Path) -> Path:
+    """Screenshots go to $DFPIPE_SCREENSHOTS when set (to look at them), else tmp."""
+    d = Path(os.environ.get("DFPIPE_SCREENSHOTS", tmp))
+    d.mkdir(parents=True, exist_ok=True)
+    return d
+
+
+@pytest.fixture(scope="module")
+def reported(tmp_path_factory):
+    """A default small-arena trial (0.4 px noise, wand calibration), run with --report."""
+    out = tmp_path_factory.mktemp("rep") / "trial"
+    write_trial(make_trial(seed=2, n_frames=300, noise_px=NOISE_PX), out)
+    assert main(["run", str(out), "--quiet", "--report"]) == 0
+    return out, out.parent / "trial-truth"
+
+
+@pytest.mark.slow
+def test_page_renders_in_chromium(reported, tmp_path):
+    from tests.chromium import open_page
+
+    trial, _ = reported
+    page = trial / "dfpipe" / "report.html"
+    # Self-contained: no external fetches of any kind.
+    text = page.read_text()
+    assert not re.search(r'(src|href)="(?!data:|#)', text)
+    shot = save_screenshot_dir(tmp_path) / "trial-report.png"
+    seen = open_page(page, shot)
+    assert seen.errors == []
+    assert len(seen.images) >= 8
+    assert all(w > 0 for _, w in seen.images), seen.images
+    for heading in (
+        "Reprojection error per camera",
+        "Wand length",
+        "Rigid distances",
+        "Body Euler angles",
+        "Wing angles",
+        "Stroke planes",
+    ):
+        assert heading in seen.text
+    # The grouped warnings: one line with a count instead of a line per marker.
+    manifest = json.loads((trial / "dfpipe" / "manifest.json").read_text())
+    n_gap = sum("seen by < 2 cameras" in w for w in manifest["warnings"])
+    assert n_gap > 1
+    assert f"{n_gap} ×" in seen.text
+    import cv2
+
+    img = cv2.imread(str(shot))
+    assert img.shape[0] == seen.height and img.shape[1] == 1200
+    assert img.std() > 20  # not a blank page
+
+
+def test_browser_check_catches_errors(tmp_path):
+    """The browser check itself fails on a broken image and a console error."""
+    from tests.chromium import open_page
+
+    bad = tmp_path / "bad.html"
+    bad.write_text(
+        '<!DOCTYPE html><html><head><script>console.error("boom")</script></head>'
+        '<body><img alt="x" src="missing.png"></body></html>'
+    )
+    seen = open_page(bad)
+    assert "boom" in seen.errors
+    assert any("ERR_FILE_NOT_FOUND" in e for e in seen.errors)
+    assert seen.images == [("x", 0)]
+
+
+@pytest.mark.slow
+def test_plotted_series_equal_their_columns(reported):
+    trial, _ = reported
+    data = page_data(trial / "dfpipe" / "report.html")
+    body = pd.read_parquet(trial / "dfpipe" / "body.parquet")
+    wings = pd.read_parquet(trial / "dfpipe" / "wings.parquet")
+    # 300 frames: under the 2000-point cap, so every sample is drawn (7 significant digits).
+    for c in ("yaw_deg", "pitch_deg", "roll_deg"):
+        np.testing.assert_allclose(
+            np.array(data["body"][c], dtype=float), body[c], rtol=1e-6, atol=1e-9
+        )
+    for c in ("omega_x", "omega_y", "omega_z"):
+        np.testing.assert_allclose(np.array(data["omega"][c], dtype=float), body[c], rtol=1e-6)
+    np.testing.assert_allclose(
+        np.array(data["flight"]["com_z"], dtype=float), body["com_z"], rtol=1e-6
+    )
+    s = wings[(wings["wing"] == "RH") & (wings["station"] == "outer")].sort_values("frame")
+    np.testing.assert_allclose(
+        np.array(data["wings"]["RH/outer"]["pitch_deg"], dtype=float), s["pitch_deg"], rtol=1e-6
+    )
+    # The recomputed Euler-rate ω follows the table's where the table used it.
+    w_e = np.array(data["omega"]["euler"], dtype=float).T
+    ok = np.isfinite(w_e).all(axis=1) & (body["omega_source"] == "euler").to_numpy()
+    assert ok.sum() > 150
+    w = body[["omega_x", "omega_y", "omega_z"]].to_numpy()[ok]
+    assert np.median(np.linalg.norm(w_e[ok] - w, axis=1)) < 0.05 * np.median(
+        np.linalg.norm(w, axis=1)
+    )
+
+
+def _mad_by_pandas(p3: pd.DataFrame, a: str, b: str) -> float:
+    """Mean |d − mean d| of one pair, straight from the long table."""
+    wide = p3.set_index(["frame", "name"])[["x", "y", "z"]].unstack("name")
+    d = np.sqrt(sum((wide[(c, a)] - wide[(c, b)]) ** 2 for c in "xyz"))
+    return float((d - d.mean()).abs().mean())
+
+
+@pytest.mark.slow
+def test_rigid_numbers_match_an_independent_computation(reported):
+    trial, _ = reported
+    mad = page_data(trial / "dfpipe" / "report.html")["rigid_mad"]
+    p3 = pd.read_parquet(trial / "dfpipe" / "points3d.parquet")
+    assert len(mad) == 3 + 4 * 36  # y-frame pairs and every pair of each 9-marker wing
+    for key in (
+        "yframe1-yframe2",
+        "yframe2-yframe3",
+        "LF_inner_LE-LF_outer_TE",
+        "RH_mid_C-RH_outer_TE",
+    ):
+        a, b = key.split("-")
+        assert mad[key] == pytest.approx(_mad_by_pandas(p3, a, b), rel=1e-9)
+
+
+def _sigma_distance(L, X, seen, pairs, sigma_px):
+    """Std of a pair's distance from σ_px pixel noise by linearised triangulation.
+
+    Per point, the 2×3 Jacobian of each camera's DLT projection that sees it stacks to J;
+    the 3D covariance is σ² (JᵀJ)⁻¹, and the distance's variance uᵀ(Σ_a + Σ_b)u with u the
+    pair's direction. L (C, 11), X (F, M, 3), seen (F, M, C) bool. Returns (F, K).
+    """
+    w = np.einsum("ck,fmk->fmc", L[:, 8:11], X) + 1.0
+    u = (np.einsum("ck,fmk->fmc", L[:, 0:3], X) + L[:, 3]) / w
+    v = (np.einsum("ck,fmk->fmc", L[:, 4:7], X) + L[:, 7]) / w
+    Ju = (L[None, None, :, 0:3] - u[..., None] * L[None, None, :, 8:11]) / w[..., None]
+    Jv = (L[None, None, :, 4:7] - v[..., None] * L[None, None, :, 8:11]) / w[..., None]
+    m = seen[..., None].astype(float)
+    JtJ = np.einsum("fmci,fmcj->fmij", Ju * m, Ju) + np.einsum("fmci,fmcj->fmij", Jv * m, Jv)
+    ok = seen.sum(axis=-1) >= 2
+    cov = np.full(JtJ.shape, np.nan)
+    cov[ok] = sigma_px**2 * np.linalg.inv(JtJ[ok])
+    out = []
+    for a, b in pairs:
+        d = X[:, a] - X[:, b]
+        dirn = d / np.linalg.norm(d, axis=-1, keepdims=True)
+        var = np.einsum("fi,fij,fj->f", dirn, cov[:, a] + cov[:, b], dirn)
+        out.append(np.sqrt(var))
+    return np.stack(out, axis=1)
+
+
+@pytest.mark.slow
+def test_rigid_deviation_is_the_size_the_noise_implies(reported):
+    """0.4 px of digitising noise → the MAD the cameras' geometry predicts.
+
+    A pixel error δ moves a point by ≈ δ·Z/f across the ray; with three cameras at
+    Z ≈ 300–500 mm and f ≈ 1000–2000 px that is ~0.1 mm per px, so 0.4 px gives distance
+    errors of ~0.05–0.1 mm (the thesis's real markers: 0.23 mm). The exact prediction per
+    frame comes from linearised triangulation through the true cameras (which views exist
+    per frame from the tracks file), and E|N(0, σ)| = σ·sqrt(2/π).
+    """
+    trial, truth = reported
+    mad = page_data(trial / "dfpipe" / "report.html")["rigid_mad"]
+    cams = pd.read_parquet(truth / "cameras.parquet")
+    L = cams[[f"L{i}" for i in range(1, 12)]].to_numpy()
+    ref = pd.read_parquet(truth / "points3d.parquet").sort_values(["frame", "point"])
+    names = list(ref.drop_duplicates("point")["name"])
+    X = ref[["x", "y", "z"]].to_numpy().reshape(-1, len(names), 3)
+    seen = np.isfinite(read_xypts(trial / "tracks_xypts.csv", 3).data).all(axis=-1)
+    keys = list(mad)
+    pairs = [tuple(names.index(n) for n in k.split("-")) for k in keys]
+    sig = _sigma_distance(L, X, seen, pairs, NOISE_PX)
+    with np.errstate(invalid="ignore"):
+        predicted = np.sqrt(2 / np.pi) * np.nanmean(sig, axis=0)
+    got = np.array([mad[k] for k in keys])
+    ratio = got / predicted
+    # Per pair, ~250 frames: the sample MAD scatters by ~±8 %; the calibration from a noisy
+    # wand adds a little. Pooled over 147 pairs the mean is within a few per cent.
+    assert 0.05 < predicted.min() and predicted.max() < 0.2  # mm: the size named above
+    assert np.all((ratio > 0.75) & (ratio < 1.3)), (ratio.min(), ratio.max())
+    assert abs(np.mean(ratio) - 1) < 0.06, np.mean(ratio)
+
+
+def test_missing_matplotlib_says_how_to_install(tmp_path, monkeypatch, capsys):
+    trial = tmp_path / "t"
+    shutil.copytree(Path(__file__).parents[2] / "data" / "sample_trial", trial)
+    (trial / "dfpipe").mkdir()
+    (trial / "dfpipe" / "manifest.json").write_text('{"trial": "t", "stages": []}')
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib → ImportError
+    assert main(["report", str(trial)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["dfpipe: error: the report needs matplotlib: pip install 'dfpipe[report]'"]
+    assert not (trial / "dfpipe" / "report.html").exists()
+
+
+def test_report_of_a_trial_never_run_is_bad_input(tmp_path, capsys):
+    trial = tmp_path / "t"
+    shutil.copytree(Path(__file__).parents[2] / "data" / "sample_trial", trial)
+    assert main(["report", str(trial)]) == 2
+    assert "run `dfpipe run` on the trial first" in capsys.readouterr().err

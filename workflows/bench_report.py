@@ -1,0 +1,67 @@
+"""Benchmark: `dfpipe report` on a 2,000-frame synthetic trial (goal ≤ 5 s).
+
+    python workflows/bench_report.py [--frames 2000] [--repeats 3] [--keep DIR]
+
+Makes a default small-arena trial (3 cameras, 39 markers, wand calibration), runs the
+pipeline once (not timed), then times writing report.html in a fresh process each repeat
+(so matplotlib's import is counted, as a user's `dfpipe report` pays it), and in-process
+after a warm-up (the page alone). Prints wall and CPU time; CPU time is the steadier
+number on a shared machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from dfpipe.pipeline.cli import main as dfpipe
+from dfpipe.pipeline.report import write_trial_report
+from dfpipe.pipeline.synth import make_trial, write_trial
+
+
+def _child_cpu() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=2000)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--keep", help="make the trial in this folder (default: a temporary one)")
+    args = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        trial = Path(args.keep or tmp) / "bench-trial"
+        write_trial(make_trial(seed=0, n_frames=args.frames), trial)
+        assert dfpipe(["run", str(trial), "--quiet"]) == 0
+        cmd = [sys.executable, "-m", "dfpipe.pipeline.cli", "report", str(trial)]
+        env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+        cold = []
+        for _ in range(args.repeats):
+            c0, t0 = _child_cpu(), time.perf_counter()
+            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env=env)
+            cold.append((time.perf_counter() - t0, _child_cpu() - c0))
+        write_trial_report(trial)  # warm-up: imports, font cache
+        warm = []
+        for _ in range(args.repeats):
+            c0, t0 = time.process_time(), time.perf_counter()
+            page = write_trial_report(trial)
+            warm.append((time.perf_counter() - t0, time.process_time() - c0))
+        size = page.stat().st_size / 1e6
+    load = os.getloadavg()[0]
+    print(f"report of a {args.frames}-frame trial (39 markers, 3 cameras), load {load:.1f}:")
+    for label, runs in (("dfpipe report (new process)", cold), ("in-process, warm", warm)):
+        wall = ", ".join(f"{w:.2f}" for w, _ in runs)
+        cpu = ", ".join(f"{c:.2f}" for _, c in runs)
+        print(f"  {label}: wall {wall} s; CPU {cpu} s")
+    print(f"  page {size:.1f} MB; goal ≤ 5 s")
+
+
+if __name__ == "__main__":
+    main()
