@@ -13,14 +13,14 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from .distortion import Radial2
+from .distortion import BASE_COLUMNS, EXTRA_COLUMNS, Radial2
 from .dlt import project
 from .triangulate import Triangulation, triangulate
 
 __all__ = ["DLT_COLUMNS", "Camera", "Rig"]
 
 DLT_COLUMNS = [f"L{i}" for i in range(1, 12)]
-_DIST_COLUMNS = ["fx", "fy", "cx", "cy", "k1", "k2"]
+_DIST_COLUMNS = list(BASE_COLUMNS)
 
 
 @dataclass(frozen=True)
@@ -99,17 +99,16 @@ class Rig:
 
     # -- table form (calibration.parquet rows) -------------------------------------------
     def to_frame(self) -> pd.DataFrame:
-        """One row per camera: camera, L1…L11 and, with distortion, fx…k2."""
+        """One row per camera: camera, L1…L11 and, with distortion, fx…k2 (and t1, t2, k3
+        when any camera has them non-zero)."""
+        extra = any(c.distortion is not None and c.distortion.has_extra for c in self.cameras)
+        keys = _DIST_COLUMNS + (list(EXTRA_COLUMNS) if extra else [])
         rows = []
         for cam in self.cameras:
             row: dict = {"camera": cam.name}
             row.update(dict(zip(DLT_COLUMNS, cam.dlt.tolist(), strict=True)))
             if self.has_distortion:
-                d = (
-                    cam.distortion.as_dict()
-                    if cam.distortion
-                    else dict.fromkeys(_DIST_COLUMNS, np.nan)
-                )
+                d = cam.distortion.as_dict(extra) if cam.distortion else dict.fromkeys(keys, np.nan)
                 row.update(d)
             rows.append(row)
         return pd.DataFrame(rows)
@@ -124,7 +123,8 @@ class Rig:
             r = row._asdict()
             dist = None
             if all(k in r for k in _DIST_COLUMNS) and np.isfinite(r["fx"]):
-                dist = Radial2(**{k: float(r[k]) for k in _DIST_COLUMNS})
+                keys = _DIST_COLUMNS + [k for k in EXTRA_COLUMNS if k in r]
+                dist = Radial2(**{k: float(r[k]) for k in keys})
             size = image_sizes[i] if image_sizes else None
             cams.append(Camera(str(r["camera"]), np.array([r[k] for k in DLT_COLUMNS]), size, dist))
         return cls(tuple(cams))

@@ -66,6 +66,7 @@ class CalibrationConfig:
     background: Path | None = None
     distortion: str = "none"
     focal_px: tuple[float, ...] | None = None  # dfpipe extension: initial focal guess(es)
+    profile: Path | None = None  # easyWand / DLTdv 8 / Argus camera profile (a fixed lens)
 
 
 @dataclass(frozen=True)
@@ -163,7 +164,15 @@ class TrialConfig:
         files: list[Path] = []
         cal = self.calibration
         if cal is not None:
-            for p in (cal.dlt, cal.wand, cal.control, cal.axes, cal.gravity, cal.background):
+            for p in (
+                cal.dlt,
+                cal.wand,
+                cal.control,
+                cal.axes,
+                cal.gravity,
+                cal.background,
+                cal.profile,
+            ):
                 if p is not None:
                     files.append(p)
         for p in (
@@ -390,6 +399,7 @@ def parse_trial(raw: dict, root: Path, src: Path, default_name: str | None = Non
                     "control",
                     "distortion",
                     "focal_px",
+                    "profile",
                 ),
             ),
             root,
@@ -554,9 +564,11 @@ def _calibration(sec: _Section, root: Path, cams: CamerasConfig | None) -> Calib
         raise sec.err("dlt", f"give exactly one of dlt, wand or control, got {sources or 'none'}")
     source = sources[0]
     kw: dict[str, Any] = {"source": source}
-    for key in ("dlt", "wand", "control", "axes", "gravity", "background"):
+    for key in ("dlt", "wand", "control", "axes", "gravity", "background", "profile"):
         kw[key] = sec.path(key, root)
     kw["distortion"] = sec.string("distortion", "none", choices=DISTORTIONS)
+    if kw["profile"] is not None and kw["distortion"] != "none":
+        raise sec.err("distortion", "the camera profile gives the lens: leave distortion out")
     if source == "wand":
         kw["wand_length"] = sec.number("wand_length", required=True, positive=True)
     elif sec.has("wand_length"):

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .camfiles import read_profile
 from .config import TrialConfig
 from .errors import TrialError
 from .pointfiles import PointTable, read_control, read_dlt, read_xypts, read_xyz
@@ -230,6 +231,8 @@ def validate_trial(cfg: TrialConfig) -> list[str]:
         C = cfg.cameras.n
         if cal.dlt is not None:
             read_dlt(cal.dlt, C)
+        if cal.profile is not None:
+            read_profile(cal.profile, C)
         if cal.control is not None:
             X, uv = read_control(cal.control, C)
             if len(X) == 0:

@@ -13,9 +13,11 @@ import pandas as pd
 
 from dfpipe.calibration.camera import DLT_COLUMNS, Camera, Rig
 from dfpipe.calibration.distortion import Radial2
-from dfpipe.calibration.dlt import decompose, flip_v
+from dfpipe.calibration.dlt import decompose, flip_v, project
+from dfpipe.calibration.triangulate import triangulate
 from dfpipe.calibration.wand import WandDataError
 
+from ..camfiles import read_profile
 from ..config import TrialConfig
 from ..errors import TrialError
 from ..pointfiles import read_control, read_dlt, read_xypts
@@ -33,6 +35,9 @@ UNITS = {
     "cy": "px",
     "k1": "1",
     "k2": "1",
+    "t1": "1",
+    "t2": "1",
+    "k3": "1",
 }
 
 
@@ -66,10 +71,11 @@ def _sample_tracks(cfg: TrialConfig, max_points: int = 5000) -> np.ndarray | Non
 
 
 def _per_camera_rms(rig: Rig, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """RMS reprojection distance per camera over triangulated points (measured px)."""
+    """RMS reprojection distance per camera over triangulated points, in undistorted
+    pixels (the DLT's own, as residual_px)."""
     tri = rig.triangulate(uv)
-    proj = rig.project(tri.xyz)
-    d = np.sqrt(np.sum((proj - uv) ** 2, axis=-1))  # (N, C)
+    proj = project(rig.dlt, tri.xyz)
+    d = np.sqrt(np.sum((proj - rig.undistort(uv)) ** 2, axis=-1))  # (N, C)
     ok = np.isfinite(d)
     n = ok.sum(axis=0)
     with np.errstate(invalid="ignore"):
@@ -77,12 +83,29 @@ def _per_camera_rms(rig: Rig, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return rms, n
 
 
+def _profile(cfg: TrialConfig) -> tuple[Radial2, ...] | None:
+    """The lenses of ``[calibration] profile`` (trial pixel origin), or None."""
+    path = cfg.calibration.profile
+    return None if path is None else read_profile(path, cfg.cameras.n)
+
+
+def _undistorted(uv: np.ndarray | None, lenses: tuple[Radial2, ...] | None) -> np.ndarray | None:
+    """(…, C, 2) measured pixels → undistorted with each camera's profile lens."""
+    if uv is None or lenses is None:
+        return uv
+    out = np.empty_like(uv)
+    for c, lens in enumerate(lenses):
+        out[..., c, :] = lens.undistort(uv[..., c, :])
+    return out
+
+
 def _from_dlt(ctx: Context) -> tuple[Rig, pd.DataFrame, dict]:
     cfg = ctx.config
     cams = cfg.cameras
     L = read_dlt(cfg.calibration.dlt, cams.n)
     sizes = cams.image_size or (None,) * cams.n
-    rig = Rig(tuple(Camera(n, L[c], sizes[c]) for c, n in enumerate(cams.names)))
+    lenses = _profile(cfg) or (None,) * cams.n
+    rig = Rig(tuple(Camera(n, L[c], sizes[c], lenses[c]) for c, n in enumerate(cams.names)))
 
     # Handedness: with a right-handed lab frame, a top-left camera decomposes to a proper
     # rotation (det +1) and a bottom-left one to det −1.
@@ -103,10 +126,11 @@ def _from_dlt(ctx: Context) -> tuple[Rig, pd.DataFrame, dict]:
             # The other pixel origin, applied to the same points: a markedly better fit
             # means the coefficients and the points disagree about the origin.
             H = np.array([h for _, h in cams.image_size], dtype=float)
-            other = uv.copy()
+            und = rig.undistort(uv)
+            other = und.copy()
             other[..., 1] = H - other[..., 1]
-            med = np.nanmedian(rig.triangulate(uv).residual_px)
-            med_other = np.nanmedian(rig.triangulate(other).residual_px)
+            med = np.nanmedian(triangulate(rig.dlt, und).residual_px)
+            med_other = np.nanmedian(triangulate(rig.dlt, other).residual_px)
             if med_other < 0.5 * med and med > 1.0:
                 alt = "top-left" if cams.origin == "bottom-left" else "bottom-left"
                 ctx.warn(
@@ -125,6 +149,8 @@ def _from_control(ctx: Context) -> tuple[Rig, pd.DataFrame, dict]:
     path = cfg.calibration.control
     X, uv = read_control(path, cams.n)
     sizes = cams.image_size or (None,) * cams.n
+    lenses = _profile(cfg)
+    uv = _undistorted(uv, lenses)  # a profile's lens is fixed: fit the DLT to undistorted px
     out, rows = [], []
     for c, name in enumerate(cams.names):
         try:
@@ -142,7 +168,7 @@ def _from_control(ctx: Context) -> tuple[Rig, pd.DataFrame, dict]:
                 f"{', …' if len(rows_bad) > 10 else ''}; "
                 f"{np.nanmax(res.rejected_px):.2f} px at worst)"
             )
-        out.append(Camera(name, cam.dlt, sizes[c], cam.distortion))
+        out.append(Camera(name, cam.dlt, sizes[c], lenses[c] if lenses else cam.distortion))
         rows.append({"reproj_rms_px": res.reproj_rms_px, "n_points": res.n_points})
         ctx.progress(f"{name}: {res.n_points} control points, RMS {res.reproj_rms_px:.3f} px")
     return Rig(tuple(out)), pd.DataFrame(rows), {"lab_frame": "given by the control points"}
@@ -164,6 +190,9 @@ def _from_wand(ctx: Context) -> tuple[Rig, pd.DataFrame, dict]:
     cal, cams = cfg.calibration, cfg.cameras
     C = cams.n
     H = np.array([h for _, h in cams.image_size], dtype=float)
+    # A profile's lens is held fixed: the wand fits a pinhole camera to undistorted pixels,
+    # starting from the profile's focal length.
+    lenses = _profile(cfg)
 
     def points(path, n_pts: int | None, what: str) -> np.ndarray | None:
         if path is None:
@@ -173,14 +202,17 @@ def _from_wand(ctx: Context) -> tuple[Rig, pd.DataFrame, dict]:
             raise TrialError(path, "header", f"{what}: expected {n_pts} points, got {tab.n_points}")
         if n_pts is None and tab.n_points < 2:
             raise TrialError(path, "header", f"{what}: expected 2 or more points")
-        return _to_top_left(tab.data, H, cams.origin)
+        return _to_top_left(_undistorted(tab.data, lenses), H, cams.origin)
 
     wand = points(cal.wand, 2, "a wand file holds the wand's two ends")
     axes = points(cal.axes, 3, "axis points are origin, +x, +y")
     grav = points(cal.gravity, None, "a plumb line")
     bg = points(cal.background, 1, "background points: one per row")
+    focal = cal.focal_px
+    if focal is None and lenses is not None:
+        focal = tuple(float(np.sqrt(d.fx * d.fy)) for d in lenses)
     opts = WandOptions(
-        focal_px=cal.focal_px if cal.focal_px is None or len(cal.focal_px) > 1 else cal.focal_px[0],
+        focal_px=focal if focal is None or len(focal) > 1 else focal[0],
         distortion=cal.distortion,
     )
     try:
@@ -222,7 +254,9 @@ def _from_wand(ctx: Context) -> tuple[Rig, pd.DataFrame, dict]:
         if cams.origin == "bottom-left":
             dlt = flip_v(dlt, H[c])
             if dist is not None:
-                dist = Radial2(dist.fx, dist.fy, dist.cx, H[c] - dist.cy, dist.k1, dist.k2)
+                dist = dist.flipped(H[c])
+        if lenses is not None:
+            dist = lenses[c]  # already in the trial's origin
         out.append(Camera(cams.names[c], dlt, cams.image_size[c], dist))
     stats = pd.DataFrame(
         {
@@ -274,7 +308,7 @@ def _inputs(cfg: TrialConfig) -> list:
     cal = cfg.calibration
     if cal is None:
         return []
-    files = [cal.dlt, cal.wand, cal.control, cal.axes, cal.gravity, cal.background]
+    files = [cal.dlt, cal.wand, cal.control, cal.axes, cal.gravity, cal.background, cal.profile]
     # The DLT-file checks read the tracks, so they are an input there.
     if cal.source == "dlt" and cfg.tracks is not None and not cfg.tracks_3d:
         files.append(cfg.tracks)
@@ -306,7 +340,7 @@ def _skip(cfg: TrialConfig) -> str | None:
 
 
 STAGE = Stage(
-    version=2,
+    version=3,
     name="calibration",
     outputs=("calibration.parquet",),
     compute=compute,
