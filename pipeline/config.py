@@ -54,9 +54,9 @@ class CamerasConfig:
 
 @dataclass(frozen=True)
 class CalibrationConfig:
-    """Exactly one source: ``dlt``, ``wand`` (+ ``wand_length``) or ``control``."""
+    """Exactly one source: ``dlt``, ``wand`` (+ ``wand_length``), ``control`` or ``anipose``."""
 
-    source: str  # "dlt" | "wand" | "control"
+    source: str  # "dlt" | "wand" | "control" | "anipose"
     dlt: Path | None = None
     wand: Path | None = None
     wand_length: float | None = None
@@ -67,6 +67,7 @@ class CalibrationConfig:
     distortion: str = "none"
     focal_px: tuple[float, ...] | None = None  # dfpipe extension: initial focal guess(es)
     profile: Path | None = None  # easyWand / DLTdv 8 / Argus camera profile (a fixed lens)
+    anipose: Path | None = None  # an aniposelib calibration.toml (a source)
 
 
 @dataclass(frozen=True)
@@ -172,6 +173,7 @@ class TrialConfig:
                 cal.gravity,
                 cal.background,
                 cal.profile,
+                cal.anipose,
             ):
                 if p is not None:
                     files.append(p)
@@ -400,6 +402,7 @@ def parse_trial(raw: dict, root: Path, src: Path, default_name: str | None = Non
                     "distortion",
                     "focal_px",
                     "profile",
+                    "anipose",
                 ),
             ),
             root,
@@ -559,14 +562,20 @@ def _cameras(sec: _Section) -> CamerasConfig:
 
 
 def _calibration(sec: _Section, root: Path, cams: CamerasConfig | None) -> CalibrationConfig:
-    sources = [k for k in ("dlt", "wand", "control") if sec.has(k)]
+    sources = [k for k in ("dlt", "wand", "control", "anipose") if sec.has(k)]
     if len(sources) != 1:
-        raise sec.err("dlt", f"give exactly one of dlt, wand or control, got {sources or 'none'}")
+        raise sec.err(
+            "dlt", f"give exactly one of dlt, wand, control or anipose, got {sources or 'none'}"
+        )
     source = sources[0]
     kw: dict[str, Any] = {"source": source}
-    for key in ("dlt", "wand", "control", "axes", "gravity", "background", "profile"):
+    for key in ("dlt", "wand", "control", "axes", "gravity", "background", "profile", "anipose"):
         kw[key] = sec.path(key, root)
     kw["distortion"] = sec.string("distortion", "none", choices=DISTORTIONS)
+    if source == "anipose":
+        for key in ("profile", "distortion"):
+            if sec.has(key):
+                raise sec.err(key, "an anipose calibration carries its own lenses: leave it out")
     if kw["profile"] is not None and kw["distortion"] != "none":
         raise sec.err("distortion", "the camera profile gives the lens: leave distortion out")
     if source == "wand":

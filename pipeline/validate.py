@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .camfiles import read_profile
+from .camfiles import read_anipose, read_profile
 from .config import TrialConfig
 from .errors import TrialError
 from .pointfiles import PointTable, read_control, read_dlt, read_xypts, read_xyz
@@ -233,6 +233,8 @@ def validate_trial(cfg: TrialConfig) -> list[str]:
             read_dlt(cal.dlt, C)
         if cal.profile is not None:
             read_profile(cal.profile, C)
+        if cal.anipose is not None:
+            read_anipose(cal.anipose, cfg.cameras.names, cfg.cameras.origin)
         if cal.control is not None:
             X, uv = read_control(cal.control, C)
             if len(X) == 0:

@@ -1,9 +1,10 @@
 """Calibration stage adapter: trial files → ``Rig`` → calibration.parquet.
 
-Three sources (trial-format.md): a DLT coefficient file, control points, or a wand. The
-math lives in ``dfpipe.calibration``; this module reads the files, converts pixel origins
-where OpenCV needs top-left pixels (wand only), and turns failures into ``TrialError``
-naming the file.
+Four sources (trial-format.md): a DLT coefficient file, control points, a wand, or an
+anipose calibration; a camera profile (a fixed lens) may join the first three. The math
+lives in ``dfpipe.calibration``; this module reads the files, converts pixel origins where
+OpenCV needs top-left pixels (wand only), and turns failures into ``TrialError`` naming
+the file.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from dfpipe.calibration.dlt import decompose, flip_v, project
 from dfpipe.calibration.triangulate import triangulate
 from dfpipe.calibration.wand import WandDataError
 
-from ..camfiles import read_profile
+from ..camfiles import read_anipose, read_profile
 from ..config import TrialConfig
 from ..errors import TrialError
 from ..pointfiles import read_control, read_dlt, read_xypts
@@ -117,6 +118,18 @@ def _from_dlt(ctx: Context) -> tuple[Rig, pd.DataFrame, dict]:
             "frame; body and wing angles assume a right-handed one"
         )
 
+    return (
+        rig,
+        _given_rig_stats(ctx, rig, "DLT coefficients"),
+        {"lab_frame": "given by the DLT coefficients"},
+    )
+
+
+def _given_rig_stats(ctx: Context, rig: Rig, what: str) -> pd.DataFrame:
+    """reproj_rms_px / n_points of a given (not fitted) rig on the trial's tracks, and a
+    warning when the tracks fit the other pixel origin markedly better."""
+    cfg = ctx.config
+    cams = cfg.cameras
     stats = pd.DataFrame({"reproj_rms_px": np.nan, "n_points": 0}, index=range(cams.n))
     uv = _sample_tracks(cfg)
     if uv is not None and len(uv):
@@ -134,11 +147,29 @@ def _from_dlt(ctx: Context) -> tuple[Rig, pd.DataFrame, dict]:
             if med_other < 0.5 * med and med > 1.0:
                 alt = "top-left" if cams.origin == "bottom-left" else "bottom-left"
                 ctx.warn(
-                    f"the tracks fit the DLT coefficients markedly better with a {alt} pixel "
+                    f"the tracks fit the {what} markedly better with a {alt} pixel "
                     f"origin (median residual {med_other:.2f} px vs {med:.2f} px with "
                     f"[cameras] origin = {cams.origin!r}): check the origin"
                 )
-    return rig, stats, {"lab_frame": "given by the DLT coefficients"}
+    return stats
+
+
+def _from_anipose(ctx: Context) -> tuple[Rig, pd.DataFrame, dict]:
+    cfg = ctx.config
+    cams = cfg.cameras
+    path = cfg.calibration.anipose
+    found = read_anipose(path, cams.names, cams.origin)
+    if cams.image_size is not None:
+        for c, cam in enumerate(found):
+            if tuple(cams.image_size[c]) != cam.size:
+                ctx.warn(
+                    f"{cfg.rel(path)}: camera {cam.name} is {cam.size[0]} × {cam.size[1]} px "
+                    f"there, {cams.image_size[c][0]} × {cams.image_size[c][1]} in [cameras] "
+                    "image_size (the pixel origin conversion uses anipose's height)"
+                )
+    rig = Rig(tuple(Camera(c.name, c.dlt, c.size, c.lens) for c in found))
+    stats = _given_rig_stats(ctx, rig, "anipose cameras")
+    return rig, stats, {"lab_frame": "given by the anipose calibration (its unit too)"}
 
 
 def _from_control(ctx: Context) -> tuple[Rig, pd.DataFrame, dict]:
@@ -283,9 +314,13 @@ def compute(ctx: Context) -> StageResult:
     cfg = ctx.config
     source = cfg.calibration.source
     ctx.progress(f"from {source} ({cfg.cameras.n} cameras)")
-    rig, stats, summary = {"dlt": _from_dlt, "control": _from_control, "wand": _from_wand}[source](
-        ctx
-    )
+    sources = {
+        "dlt": _from_dlt,
+        "control": _from_control,
+        "wand": _from_wand,
+        "anipose": _from_anipose,
+    }
+    rig, stats, summary = sources[source](ctx)
     df = pd.concat([rig.to_frame(), stats.reset_index(drop=True)], axis=1)
     df["n_points"] = df["n_points"].astype("int64")
     # The spec's column order: camera, L1…L11, reproj_rms_px, n_points, then the distortion
@@ -309,8 +344,9 @@ def _inputs(cfg: TrialConfig) -> list:
     if cal is None:
         return []
     files = [cal.dlt, cal.wand, cal.control, cal.axes, cal.gravity, cal.background, cal.profile]
+    files.append(cal.anipose)
     # The DLT-file checks read the tracks, so they are an input there.
-    if cal.source == "dlt" and cfg.tracks is not None and not cfg.tracks_3d:
+    if cal.source in ("dlt", "anipose") and cfg.tracks is not None and not cfg.tracks_3d:
         files.append(cfg.tracks)
     return [f for f in files if f is not None]
 
