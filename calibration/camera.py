@@ -92,10 +92,14 @@ class Rig:
         return np.stack([cam.project(X) for cam in self.cameras], axis=-2)
 
     def triangulate(
-        self, uv: np.ndarray, *, outlier_px: float | str | None = None
+        self,
+        uv: np.ndarray,
+        *,
+        outlier_px: float | str | None = None,
+        time_axis: int | None = None,
     ) -> Triangulation:
         """Measured pixels (..., C, 2), NaN where unseen → lab points (see ``triangulate``)."""
-        return triangulate(self.dlt, self.undistort(uv), outlier_px=outlier_px)
+        return triangulate(self.dlt, self.undistort(uv), outlier_px=outlier_px, time_axis=time_axis)
 
     # -- table form (calibration.parquet rows) -------------------------------------------
     def to_frame(self) -> pd.DataFrame:

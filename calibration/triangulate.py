@@ -139,6 +139,7 @@ AUTO_FLOOR_PX = 5.0
 _MEDIAN_CHI2_2 = 2.0 * np.log(2.0)
 _SIGMA_SAMPLE = 5_000  # points used to estimate σ_c (evenly spaced)
 _SCREEN = 0.6  # margin of the screen on the all-camera residuals (see triangulate)
+_CONSISTENT = 3.0  # residual (in σ) under which the views left after a removal agree
 
 
 _PAIRS = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))  # upper triangle of a 3×3
@@ -249,32 +250,64 @@ def _drop_one(
     rows: np.ndarray,
     candidates: np.ndarray,
     thr: np.ndarray,
+    reference: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For the points ``rows``, the candidate camera (``candidates`` (R, C) bool) whose
     removal leaves the smallest residual, distances in units of each camera's threshold
-    ``thr`` (C,). Returns that camera (−1: no candidate leaves a point), the point (R, 3)
-    and the distances (R, C) without it."""
+    ``thr`` (C,). With 3 cameras a view displaced along another camera's epipolar line
+    leaves two consistent pairs (residual < ``_CONSISTENT``); where ``reference`` (R, 3)
+    gives the point's position from its neighbours in time, the consistent removal whose
+    point lies nearest to it wins. Returns that camera (−1: no candidate leaves a point),
+    the point (R, 3) and the distances (R, C) without it."""
     C = L.shape[0]
-    best_res = np.full(rows.size, np.inf)
-    best_X = np.full((rows.size, 3), np.nan)
-    best_d = np.full((rows.size, C), np.nan)
-    best_c = np.full(rows.size, -1)
+    res = np.full((rows.size, C), np.inf)
+    Xs = np.full((rows.size, C, 3), np.nan)
+    ds = np.full((rows.size, C, C), np.nan)
     for c in range(C):
         wc = w[rows].copy()
         wc[:, c] = 0.0
-        Xc = _solve(L, clean[rows], wc)
-        dc = np.where(wc > 0, reprojection_distance(L, Xc, clean[rows]), np.nan)
-        rc = _residual(dc / thr, wc)
-        better = candidates[:, c] & np.isfinite(rc) & (rc < best_res)
-        best_res[better] = rc[better]
-        best_X[better] = Xc[better]
-        best_d[better] = dc[better]
-        best_c[better] = c
-    return best_c, best_X, best_d
+        Xs[:, c] = _solve(L, clean[rows], wc)
+        ds[:, c] = np.where(wc > 0, reprojection_distance(L, Xs[:, c], clean[rows]), np.nan)
+        rc = _residual(ds[:, c] / thr, wc)
+        res[:, c] = np.where(candidates[:, c] & np.isfinite(rc), rc, np.inf)
+    best = np.argmin(res, axis=1)
+    if reference is not None:
+        consistent = res < _CONSISTENT
+        ambiguous = (consistent.sum(axis=1) >= 2) & np.isfinite(reference).all(axis=1)
+        if ambiguous.any():
+            gap = np.linalg.norm(Xs[ambiguous] - reference[ambiguous, None], axis=-1)
+            gap[~consistent[ambiguous]] = np.inf
+            best[ambiguous] = np.argmin(gap, axis=1)
+    r = np.arange(rows.size)
+    found = np.isfinite(res[r, best])
+    return np.where(found, best, -1), Xs[r, best], ds[r, best]
+
+
+def _time_reference(X: np.ndarray, lead: tuple[int, ...], rows: np.ndarray) -> np.ndarray:
+    """(R, 3) positions of the points ``rows`` from their neighbours along axis 0 of
+    ``lead`` (the frames): the mean of the previous and next frames' points (linear in
+    time), whichever are finite and not themselves suspect; NaN without either."""
+    stride = int(np.prod(lead[1:], dtype=int))
+    frame = rows // stride
+    suspect = np.zeros(len(X), bool)
+    suspect[rows] = True
+    acc = np.zeros((rows.size, 3))
+    n = np.zeros(rows.size)
+    for step, ok in ((-stride, frame > 0), (stride, frame < lead[0] - 1)):
+        nb = np.where(ok, rows + step, 0)
+        use = ok & ~suspect[nb] & np.isfinite(X[nb]).all(axis=1)
+        acc[use] += X[nb[use]]
+        n[use] += 1
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n[:, None] > 0, acc / n[:, None], np.nan)
 
 
 def triangulate(
-    L: np.ndarray, uv: np.ndarray, *, outlier_px: float | str | None = None
+    L: np.ndarray,
+    uv: np.ndarray,
+    *,
+    outlier_px: float | str | None = None,
+    time_axis: int | None = None,
 ) -> Triangulation:
     """Triangulate points from C DLT cameras.
 
@@ -293,6 +326,9 @@ def triangulate(
         A number (px): today's absolute rule: a point whose worst all-camera reprojection
         distance exceeds it has every seen camera as a candidate.
         None: never drop.
+    time_axis : 0 when the first axis of uv's leading shape is time (frames of a track):
+        with ``"auto"``, the neighbouring frames then settle the 3-camera ambiguity of a
+        view displaced along an epipolar line (see ``_drop_one``). None: no such axis.
 
     Returns
     -------
@@ -337,7 +373,12 @@ def triangulate(
             candidates = over.any(axis=1, keepdims=True) & (w > 0)
         rows = np.flatnonzero(many & candidates.any(axis=1))
         if rows.size:
-            best_c, best_X, best_d = _drop_one(L, clean, w, rows, candidates[rows], thr)
+            ref = None
+            if outlier_px == AUTO and time_axis is not None and len(lead) >= 1:
+                if time_axis != 0:
+                    raise ValueError(f"time_axis must be 0 or None, got {time_axis!r}")
+                ref = _time_reference(X, lead, rows)
+            best_c, best_X, best_d = _drop_one(L, clean, w, rows, candidates[rows], thr, ref)
             take = best_c >= 0
             X[rows[take]] = best_X[take]
             d[rows[take]] = best_d[take]

@@ -105,7 +105,8 @@ def lab_points(ctx: Context, path: Path, is_3d: bool) -> tuple[np.ndarray, tuple
         return pts.data, pts.names
     cfg = ctx.config
     pts = read_xypts(path, cfg.cameras.n)
-    return load_rig(ctx).triangulate(pts.data, outlier_px=cfg.outlier_px).xyz, pts.names
+    tri = load_rig(ctx).triangulate(pts.data, outlier_px=cfg.outlier_px, time_axis=0)
+    return tri.xyz, pts.names
 
 
 def compute(ctx: Context) -> StageResult:
@@ -123,7 +124,7 @@ def compute(ctx: Context) -> StageResult:
 
     rig = load_rig(ctx)
     pts = read_xypts(cfg.tracks, cfg.cameras.n)
-    tri = rig.triangulate(pts.data, outlier_px=cfg.outlier_px)
+    tri = rig.triangulate(pts.data, outlier_px=cfg.outlier_px, time_axis=0)  # rows: frames
     df = long_table(cfg, tri.xyz, pts.names)
     df["residual_px"] = tri.residual_px.ravel()
     df["n_cams"] = tri.n_cams.ravel().astype("int64")
@@ -165,7 +166,7 @@ def _outlier_rule(outlier_px: float | str | None) -> dict | None:
     """The constants behind ``"auto"`` (so that a change of them reruns the stage)."""
     if outlier_px != AUTO:
         return None
-    return {"k_median": AUTO_K, "floor_px": AUTO_FLOOR_PX}
+    return {"k_sigma": AUTO_K, "floor_px": AUTO_FLOOR_PX, "tie_break": "neighbouring frames"}
 
 
 def _inputs(cfg: TrialConfig) -> list:

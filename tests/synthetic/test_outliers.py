@@ -13,7 +13,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dfpipe.calibration.dlt import project
 from dfpipe.calibration.triangulate import triangulate
 from dfpipe.pipeline.cli import main
 from dfpipe.pipeline.pointfiles import write_xypts
@@ -59,35 +58,16 @@ def test_one_population_of_residuals_drops_no_view(seed):
 FOUR = (*SMALL_CAMERAS, CameraSpec("cam4", 320.0, 20.0, 640.0, 3100.0, (512.0, 512.0), (0, 0, 0)))
 
 
-def _off_epipolar(s, X: np.ndarray, c: int) -> np.ndarray:
-    """A unit pixel direction in camera c at X as far as possible from the epipolar lines of
-    the other cameras: a displacement along one of them is ambiguous with 3 cameras (the
-    displaced view and that camera form a consistent pair)."""
-    dirs = []
-    for j, cam in enumerate(s.cameras):
-        if j != c:
-            step = project(s.dlt[c], X + 1e-3 * (X - cam.centre)) - project(s.dlt[c], X)
-            dirs.append(np.arctan2(step[1], step[0]))
-    phi = np.linspace(0, np.pi, 181)
-    gap = np.min([np.abs(np.sin(phi - a)) for a in dirs], axis=0)
-    best = phi[np.argmax(gap)]
-    return np.array([np.cos(best), np.sin(best)])
-
-
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_a_view_displaced_by_40px_is_the_one_dropped(seed):
-    """3 cameras (off the epipolar lines) and 4 cameras (any direction)."""
+    """3 cameras (the flight's frames settle which pair is right) and 4 cameras."""
     for cams in (None, FOUR):
         s, uv = _noisy(seed, [3.0] * (3 if cams is None else 4), cameras=cams)
         rng = np.random.default_rng(seed)
         f, p, c = _full_view(s, uv, rng)
-        if cams is None:
-            step = _off_epipolar(s, s.tracks.xyz[f, p], c)
-        else:
-            phi = rng.uniform(0, 2 * np.pi)
-            step = np.array([np.cos(phi), np.sin(phi)])
-        uv[f, p, c] += 40.0 * step
-        tri = triangulate(s.dlt, uv, outlier_px="auto")
+        phi = rng.uniform(0, 2 * np.pi)
+        uv[f, p, c] += 40.0 * np.array([np.cos(phi), np.sin(phi)])
+        tri = triangulate(s.dlt, uv, outlier_px="auto", time_axis=0)
         assert tri.n_dropped == 1
         assert tri.dropped[f, p] == c and tri.n_cams[f, p] == uv.shape[2] - 1
         # The point is the one the good views give, within their noise of the truth.
@@ -95,6 +75,30 @@ def test_a_view_displaced_by_40px_is_the_one_dropped(seed):
         good[c] = np.nan
         np.testing.assert_allclose(tri.xyz[f, p], triangulate(s.dlt, good).xyz, atol=1e-9)
         assert np.linalg.norm(tri.xyz[f, p] - s.tracks.xyz[f, p]) < 3.0  # mm; ≈ 0.2 mm/px
+
+
+def test_many_displaced_views_three_cameras():
+    """300 views displaced by 40 px in random directions (3 cameras, 3 px noise).
+
+    Alone, a point cannot tell a view displaced along another camera's epipolar line from
+    that camera being off (both leave a consistent pair): 89 % right. The neighbouring
+    frames of the track settle it (time_axis=0).
+    """
+    s, uv = _noisy(0, [3.0, 3.0, 3.0])
+    rng = np.random.default_rng(10)
+    seen = np.argwhere(np.isfinite(uv).all(axis=-1).all(axis=-1))
+    pick = seen[rng.choice(len(seen), 300, replace=False)]
+    cam = rng.integers(0, 3, 300)
+    phi = rng.uniform(0, 2 * np.pi, 300)
+    uv[pick[:, 0], pick[:, 1], cam] += 40.0 * np.stack([np.cos(phi), np.sin(phi)], axis=-1)
+    alone = triangulate(s.dlt, uv, outlier_px="auto")
+    tri = triangulate(s.dlt, uv, outlier_px="auto", time_axis=0)
+    right = tri.dropped[pick[:, 0], pick[:, 1]] == cam
+    assert right.mean() >= 0.98
+    assert (alone.dropped[pick[:, 0], pick[:, 1]] == cam).mean() < 0.93
+    others = tri.dropped >= 0
+    others[pick[:, 0], pick[:, 1]] = False
+    assert not others.any()  # no point without a displaced view loses one
 
 
 @pytest.mark.parametrize("bad_cam", [0, 1, 2])
