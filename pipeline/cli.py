@@ -4,6 +4,7 @@
     dfpipe validate TRIAL
     dfpipe export-dlt TRIAL FILE [--out DIR]
     dfpipe report TRIAL [--out DIR]
+    dfpipe overlay TRIAL --camera NAME --video FILE [--frames a:b] --out FILE
     dfpipe synth OUT [--preset small-arena|large-arena] [--seed N] [...]
     dfpipe bench angular-velocity [--repeats 500] [--seed N] [--out DIR]
 
@@ -137,8 +138,30 @@ def _cmd_export_dlt(args: argparse.Namespace) -> int:
 
 def _cmd_report(args: argparse.Namespace) -> int:
     from .report import write_trial_report
+    from .report.dataset import is_dataset, write_dataset_report
 
+    if is_dataset(args.target):
+        if args.out:
+            raise TrialError(None, "--out", "a dataset's page is written into the dataset")
+        print(f"dataset report → {write_dataset_report(args.target)}")
+        return 0
     print(f"report → {write_trial_report(args.target, args.out)}")
+    return 0
+
+
+def _cmd_overlay(args: argparse.Namespace) -> int:
+    from .report.overlay import write_overlay
+
+    path, n = write_overlay(
+        args.trial,
+        args.camera,
+        args.video,
+        args.out,
+        frames=args.frames,
+        video_start=args.video_start,
+        out_dir=args.tables,
+    )
+    print(f"overlay of {args.camera}: {n} frames → {path}")
     return 0
 
 
@@ -231,9 +254,34 @@ def build_parser() -> argparse.ArgumentParser:
         "the reprojection errors, residuals and gaps, rigid distances, flight path, body and "
         "wing angles and stroke planes. Needs matplotlib: pip install 'dfpipe[report]'.",
     )
-    q.add_argument("target", help="the trial folder (holds trial.toml), or its output folder")
+    q.add_argument(
+        "target",
+        help="the trial folder (holds trial.toml), its output folder, or a dataset "
+        "(holds trials.parquet: one page for all its trials)",
+    )
     q.add_argument("--out", help="the trial's output folder, if not TRIAL/dfpipe")
     q.set_defaults(func=_cmd_report)
+
+    o = sub.add_parser(
+        "overlay",
+        help="draw digitised and reprojected markers on a camera's video",
+        description="Draw each marker's digitised 2D point (green ring) and its 3D point "
+        "reprojected through calibration.parquet, distortion included (magenta cross), on the "
+        "frames of one camera's video or folder of images, and write a video (.avi MJPG, "
+        ".mp4 mp4v, .mkv lossless FFV1) or PNG frames (for a folder).",
+    )
+    o.add_argument("trial", help="the trial folder (holds trial.toml), already run")
+    o.add_argument("--camera", required=True, help="camera name from [cameras] names")
+    o.add_argument("--video", required=True, help="the camera's video file or image folder")
+    o.add_argument("--out", required=True, help="video file, or folder for PNG frames")
+    o.add_argument("--frames", help="a:b trial frame numbers, inclusive (default: all)")
+    o.add_argument(
+        "--video-start",
+        type=int,
+        help="trial frame number of the video's first image (default: [trial] first_frame)",
+    )
+    o.add_argument("--tables", help="the trial's output folder, if not TRIAL/dfpipe")
+    o.set_defaults(func=_cmd_overlay)
 
     s = sub.add_parser(
         "synth",
