@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import codecs
 import difflib
+import math
 import os
 import tomllib
 from collections.abc import Mapping
@@ -23,12 +24,14 @@ from .errors import TrialError
 __all__ = [
     "ORIGINS",
     "STATIONS",
+    "TRACK_FORMATS",
     "WINGS",
     "AnatomyConfig",
     "CalibrationConfig",
     "CamerasConfig",
     "ComConfig",
     "Hang",
+    "TrackSource",
     "TrialConfig",
     "WingConfig",
     "load_trial",
@@ -39,6 +42,7 @@ WINGS = ("LF", "RF", "LH", "RH")
 STATIONS = ("inner", "mid", "outer")
 UNITS = ("mm", "m")
 DISTORTIONS = ("none", "radial2")
+TRACK_FORMATS = ("dltdv", "dltdv-tsv", "argus", "dlc")
 
 
 @dataclass(frozen=True)
@@ -68,6 +72,29 @@ class CalibrationConfig:
     focal_px: tuple[float, ...] | None = None  # dfpipe extension: initial focal guess(es)
     profile: Path | None = None  # easyWand / DLTdv 8 / Argus camera profile (a fixed lens)
     anipose: Path | None = None  # an aniposelib calibration.toml (a source)
+
+
+@dataclass(frozen=True)
+class TrackSource:
+    """How the 2D tracks are read (trial-format.md, "Files of other tools").
+
+    format : one of ``TRACK_FORMATS``; files : the file (dltdv, dltdv-tsv, argus) or one
+    file per camera in ``[cameras]`` order (dlc); likelihood_min, bodyparts : dlc only;
+    frame_offsets : per camera, row k of camera c's file is frame first_frame + k −
+    offset_c; pixel_offsets : a CSV (``cam1_x,cam1_y,…`` per row of each camera's file) or
+    one constant (x0, y0) per camera, px, added to that camera's points first.
+    """
+
+    format: str = "dltdv"
+    files: tuple[Path, ...] = ()
+    likelihood_min: float = 0.9
+    bodyparts: tuple[str, ...] | None = None
+    frame_offsets: tuple[int, ...] | None = None
+    pixel_offsets: Path | tuple[tuple[float, float], ...] | None = None
+
+    @property
+    def offsets_file(self) -> Path | None:
+        return self.pixel_offsets if isinstance(self.pixel_offsets, Path) else None
 
 
 @dataclass(frozen=True)
@@ -130,8 +157,9 @@ class TrialConfig:
     units: str = "mm"
     cameras: CamerasConfig | None = None
     calibration: CalibrationConfig | None = None
-    tracks: Path | None = None
+    tracks: Path | None = None  # the tracks file (dlc: camera 1's); all of them: track_source
     tracks_3d: bool = False
+    track_source: TrackSource | None = None  # 2D tracks only
     yframe: tuple[int, ...] = ()
     wings: Mapping[str, WingConfig] = field(default_factory=dict)
     anatomy: AnatomyConfig | None = None
@@ -177,6 +205,11 @@ class TrialConfig:
             ):
                 if p is not None:
                     files.append(p)
+        src = self.track_source
+        if src is not None:
+            files.extend(src.files[1:])  # files[0] is self.tracks, below
+            if src.offsets_file is not None:
+                files.append(src.offsets_file)
         for p in (
             self.tracks,
             self.anatomy.file if self.anatomy else None,
@@ -412,12 +445,22 @@ def parse_trial(raw: dict, root: Path, src: Path, default_name: str | None = Non
             raise TrialError(src, "[cameras] names", "required with [calibration]")
 
     if top.has("tracks"):
-        tr = _Section(src, "tracks", raw["tracks"], ("file", "file3d"))
-        if tr.has("file") == tr.has("file3d"):
-            raise tr.err("file", "give exactly one of file (2D xypts) or file3d (3D tracks)")
+        tr = _Section(src, "tracks", raw["tracks"], _TRACKS_KEYS)
         kw["tracks_3d"] = tr.has("file3d")
-        kw["tracks"] = tr.path("file3d" if kw["tracks_3d"] else "file", root)
-        if not kw["tracks_3d"]:
+        if kw["tracks_3d"] == (tr.has("file") or tr.has("files")):
+            raise tr.err(
+                "file",
+                "give exactly one of file (2D xypts; files = [...] for DeepLabCut) or file3d "
+                "(3D tracks)",
+            )
+        if kw["tracks_3d"]:
+            extra = [k for k in _TRACKS_KEYS[3:] if tr.has(k)]
+            if extra:
+                raise tr.err(extra[0], "only used with 2D tracks (file or files), not file3d")
+            kw["tracks"] = tr.path("file3d", root)
+        else:
+            kw["track_source"] = _track_source(tr, root, kw.get("cameras"))
+            kw["tracks"] = kw["track_source"].files[0]
             if "cameras" not in kw:
                 raise TrialError(src, "[cameras] names", "required for 2D tracks")
             if "calibration" not in kw:
@@ -493,6 +536,102 @@ def parse_trial(raw: dict, root: Path, src: Path, default_name: str | None = Non
     cfg = TrialConfig(**kw)
     _check_point_numbers(cfg, src)
     return cfg
+
+
+_TRACKS_KEYS = (
+    "file",
+    "file3d",
+    "files",
+    "format",
+    "likelihood_min",
+    "bodyparts",
+    "frame_offsets",
+    "pixel_offsets",
+)
+
+
+def _track_source(tr: _Section, root: Path, cams: CamerasConfig | None) -> TrackSource:
+    """``[tracks]`` of 2D tracks: the format and its files, offsets (checked against C)."""
+    fmt = tr.string("format", "dltdv", choices=TRACK_FORMATS)
+    n = cams.n if cams is not None else None
+    if fmt == "dlc":
+        if tr.has("file"):
+            raise tr.err(
+                "file", 'with format = "dlc" give files = [...], one DeepLabCut file per camera'
+            )
+        v = tr.get("files", required=True)
+        if not isinstance(v, list) or not v or not all(isinstance(f, str) for f in v):
+            raise tr.err("files", f"must be a list of file paths, one per camera, got {v!r}")
+        if n is not None and len(v) != n:
+            raise tr.err("files", f"{len(v)} files for {n} cameras: one per camera, in order")
+        files = []
+        for i, f in enumerate(v):
+            sub = _Section(tr.src, "tracks", {"files": f}, ("files",))
+            p = sub.path("files", root)
+            if p.suffix.lower() not in (".csv", ".h5", ".hdf5"):
+                raise tr.err("files", f"{f!r}: expected a DeepLabCut .csv or .h5 file")
+            if p in files:
+                raise tr.err("files", f"{f!r} is given twice (cameras {files.index(p) + 1} "
+                              f"and {i + 1})")  # fmt: skip
+            files.append(p)
+        like = tr.number("likelihood_min", 0.9)
+        if not 0 <= like <= 1:
+            raise tr.err("likelihood_min", f"must be in [0, 1], got {like:g}")
+        parts = tr.get("bodyparts")
+        if parts is not None and (
+            not isinstance(parts, list)
+            or not parts
+            or not all(isinstance(b, str) and b for b in parts)
+            or len(set(parts)) != len(parts)
+        ):
+            raise tr.err("bodyparts", f"must be a list of distinct bodypart names, got {parts!r}")
+        kw: dict[str, Any] = dict(
+            files=tuple(files),
+            likelihood_min=like,
+            bodyparts=None if parts is None else tuple(parts),
+        )
+    else:
+        for key in ("files", "likelihood_min", "bodyparts"):
+            if tr.has(key):
+                raise tr.err(key, f'only used with format = "dlc" (this is {fmt!r})')
+        kw = dict(files=(tr.path("file", root, required=True),))
+    offs = tr.get("frame_offsets")
+    if offs is not None:
+        if not isinstance(offs, list) or not all(
+            isinstance(o, int) and not isinstance(o, bool) for o in offs
+        ):
+            raise tr.err("frame_offsets", f"must be a list of integers, one per camera, got "
+                         f"{offs!r}")  # fmt: skip
+        if n is not None and len(offs) != n:
+            raise tr.err("frame_offsets", f"{len(offs)} offsets for {n} cameras")
+        kw["frame_offsets"] = tuple(offs)
+    px = tr.get("pixel_offsets")
+    if isinstance(px, str):
+        kw["pixel_offsets"] = tr.path("pixel_offsets", root)
+    elif px is not None:
+        ok = isinstance(px, list) and all(
+            isinstance(p, list)
+            and len(p) == 2
+            and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in p)
+            for p in px
+        )
+        if not ok or (n is not None and len(px) != n):
+            raise tr.err(
+                "pixel_offsets",
+                f"must be a CSV file (cam1_x,cam1_y,… per row) or one [x0, y0] pair per camera"
+                f"{f' ({n} cameras)' if n else ''}, got {px!r}",
+            )
+        if not all(math.isfinite(x) for p in px for x in p):
+            raise tr.err("pixel_offsets", f"must be finite numbers, got {px!r}")
+        kw["pixel_offsets"] = tuple((float(x), float(y)) for x, y in px)
+    if fmt == "dlc" and cams is not None and cams.origin == "bottom-left" and not cams.image_size:
+        raise TrialError(
+            tr.src,
+            "[cameras] image_size",
+            'required with [tracks] format = "dlc" and origin = "bottom-left": DeepLabCut\'s '
+            "pixels are top-left, and v_bottom = height − v_top needs each image's height",
+        )
+    return TrackSource(format=fmt, **kw)
 
 
 def _file_key(sec: _Section, tracks_3d: bool, has_rig: bool) -> str:

@@ -28,7 +28,9 @@ import numpy as np
 from .camfiles import read_anipose, read_profile
 from .config import TrialConfig
 from .errors import TrialError
-from .pointfiles import PointTable, read_control, read_dlt, read_xypts, read_xyz
+from .formats import read_tracks
+from .formats.dltdv import read_control, read_dlt, read_xypts, read_xyz
+from .pointfiles import PointTable
 from .smoothing import window_samples
 
 __all__ = ["MIN_BODY_FRAMES", "MIN_FRAMES", "validate_trial"]
@@ -47,9 +49,14 @@ its pixels by about 1 px, the digitising noise, so the DLT's depth coefficients 
 by the noise. Real calibration volumes are far from it (flydra's five cameras: 0.25–0.67)."""
 
 
-def _read(cfg: TrialConfig, path: Path, is_3d: bool) -> PointTable:
-    """The whole point file; a file with a header and no data rows is an error."""
-    if is_3d:
+def _read(cfg: TrialConfig, path: Path, is_3d: bool, tracks: bool = False) -> PointTable:
+    """The whole point file; a file with a header and no data rows is an error.
+
+    tracks : the trial's 2D tracks, read in their ``[tracks] format`` (``formats``).
+    """
+    if tracks and not is_3d:
+        tab = read_tracks(cfg)
+    elif is_3d:
         tab = read_xyz(path)
     else:
         if cfg.cameras is None:  # config.py refuses this; kept for hand-built configs
@@ -269,7 +276,7 @@ def validate_trial(cfg: TrialConfig) -> list[str]:
 
     n_tracks = 0
     if cfg.tracks is not None:
-        tab = _read(cfg, cfg.tracks, cfg.tracks_3d)
+        tab = _read(cfg, cfg.tracks, cfg.tracks_3d, tracks=True)
         n_tracks = tab.n_points
         _check_numbers(cfg, "[markers] yframe", cfg.yframe, n_tracks, cfg.tracks)
         for w, wing in cfg.wings.items():

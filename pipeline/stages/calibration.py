@@ -21,7 +21,8 @@ from dfpipe.calibration.wand import WandDataError
 from ..camfiles import read_anipose, read_profile
 from ..config import TrialConfig
 from ..errors import TrialError
-from ..pointfiles import read_control, read_dlt, read_xypts
+from ..formats import read_tracks, track_files
+from ..formats.dltdv import read_control, read_dlt, read_xypts
 from ..runner import Context, Stage, StageResult, Table
 
 __all__ = ["STAGE", "load_rig"]
@@ -63,7 +64,7 @@ def _sample_tracks(cfg: TrialConfig, max_points: int = 5000) -> np.ndarray | Non
     """Up to max_points tracks observations (N, C, 2) seen by ≥ 2 cameras, for checks."""
     if cfg.tracks is None or cfg.tracks_3d:
         return None
-    uv = read_xypts(cfg.tracks, cfg.cameras.n).data.reshape(-1, cfg.cameras.n, 2)
+    uv = read_tracks(cfg).data.reshape(-1, cfg.cameras.n, 2)
     seen = np.isfinite(uv).all(axis=-1).sum(axis=-1) >= 2
     uv = uv[seen]
     if len(uv) > max_points:
@@ -346,8 +347,8 @@ def _inputs(cfg: TrialConfig) -> list:
     files = [cal.dlt, cal.wand, cal.control, cal.axes, cal.gravity, cal.background, cal.profile]
     files.append(cal.anipose)
     # The DLT-file checks read the tracks, so they are an input there.
-    if cal.source in ("dlt", "anipose") and cfg.tracks is not None and not cfg.tracks_3d:
-        files.append(cfg.tracks)
+    if cal.source in ("dlt", "anipose"):
+        files.extend(track_files(cfg))
     return [f for f in files if f is not None]
 
 

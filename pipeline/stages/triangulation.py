@@ -15,7 +15,8 @@ import pandas as pd
 from dfpipe.calibration.triangulate import AUTO, AUTO_FLOOR_PX, AUTO_K
 
 from ..config import TrialConfig
-from ..pointfiles import read_xypts, read_xyz
+from ..formats import read_tracks, source, track_files
+from ..formats.dltdv import read_xypts, read_xyz
 from ..runner import Context, Stage, StageResult, Table
 from .calibration import load_rig
 
@@ -122,7 +123,7 @@ def compute(ctx: Context) -> StageResult:
         return StageResult({"points3d.parquet": Table(df, units)}, summary=summary, texts=texts)
 
     rig = load_rig(ctx)
-    pts = read_xypts(cfg.tracks, cfg.cameras.n)
+    pts = read_tracks(cfg)
     tri = rig.triangulate(pts.data, outlier_px=cfg.outlier_px)
     df = long_table(cfg, tri.xyz, pts.names)
     df["residual_px"] = tri.residual_px.ravel()
@@ -169,11 +170,27 @@ def _outlier_rule(outlier_px: float | str | None) -> dict | None:
 
 
 def _inputs(cfg: TrialConfig) -> list:
-    return [cfg.tracks] if cfg.tracks is not None else []
+    if cfg.tracks is None:
+        return []
+    return [cfg.tracks] if cfg.tracks_3d else track_files(cfg)
 
 
 def _params(cfg: TrialConfig) -> dict:
+    # The keys of other tools' files, where given (a DLTdv CSV's parameters stay as
+    # before, so the results of earlier runs stay valid); the files themselves are hashed.
+    fmt: dict = {}
+    if cfg.tracks is not None and not cfg.tracks_3d:
+        src = source(cfg)
+        given = {
+            "format": src.format if src.format != "dltdv" else None,
+            "likelihood_min": src.likelihood_min if src.format == "dlc" else None,
+            "bodyparts": src.bodyparts,
+            "frame_offsets": src.frame_offsets,
+            "pixel_offsets": None if src.offsets_file else src.pixel_offsets,
+        }
+        fmt = {k: v for k, v in given.items() if v is not None}
     return {
+        **fmt,
         "outlier_px": cfg.outlier_px,
         "outlier_rule": _outlier_rule(cfg.outlier_px),
         "fps": cfg.fps,

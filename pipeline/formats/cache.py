@@ -1,0 +1,87 @@
+"""Parse each input file once per run: a bounded memo of parsed tables.
+
+``validate_trial`` reads every file of a trial in full, then the stages read them again
+(the tracks up to three times: validation, the DLT-origin check, triangulation). Inside
+``parse_once()`` (``run_trial`` enters it) a reader's result is kept, keyed by the file's
+resolved path, size and modification time (ns) and the reader's parameters, so the later
+reads share the first parse. Outside it nothing is kept: a file edited between two runs
+is always read again, even within the file system's timestamp resolution.
+
+Cached arrays are made read-only, so that a caller cannot change what the next one gets.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Hashable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+
+__all__ = ["MAX_ENTRIES", "memo", "parse_once"]
+
+MAX_ENTRIES = 32
+"""Parsed files kept at most (a trial names about ten; a DeepLabCut trial one per camera)."""
+
+T = TypeVar("T")
+
+_state = threading.local()
+
+
+def _store() -> OrderedDict | None:
+    return getattr(_state, "store", None)
+
+
+@contextmanager
+def parse_once() -> Iterator[None]:
+    """Memoise file readers within the block (re-entrant); cleared when the outermost exits."""
+    outer = _store() is None
+    if outer:
+        _state.store = OrderedDict()
+    try:
+        yield
+    finally:
+        if outer:
+            _state.store = None
+
+
+def _freeze(value: Any) -> Any:
+    """Make the arrays of a reader's result read-only (shared between callers)."""
+    if isinstance(value, np.ndarray):
+        value.setflags(write=False)
+    elif isinstance(value, tuple):
+        for v in value:
+            _freeze(v)
+    elif hasattr(value, "__dataclass_fields__"):
+        for name in value.__dataclass_fields__:
+            _freeze(getattr(value, name))
+    return value
+
+
+def memo(kind: str, path: Path, params: Hashable, read: Callable[[], T]) -> T:
+    """``read()``, or its result from earlier in this ``parse_once`` block.
+
+    kind : the reader's name; path : the file it reads; params : whatever else changes its
+    result (camera count, likelihood threshold). A file that cannot be stat'ed is read
+    (the reader words the error), never cached.
+    """
+    store = _store()
+    if store is None:
+        return read()
+    try:
+        full = Path(path).resolve()
+        st = full.stat()
+    except OSError:
+        return read()
+    key = (kind, str(full), st.st_size, st.st_mtime_ns, params)
+    if key in store:
+        store.move_to_end(key)
+        return store[key]
+    value = _freeze(read())
+    store[key] = value
+    while len(store) > MAX_ENTRIES:
+        store.popitem(last=False)
+    return value
