@@ -36,6 +36,7 @@ import pandas as pd
 from . import __version__
 from .config import TrialConfig
 from .errors import TrialError
+from .formats.cache import parse_once
 from .io import atomic_write, file_sha256, read_table, write_json, write_table
 from .validate import validate_trial
 
@@ -319,7 +320,22 @@ def run_trial(
 
     force : recompute the requested stages (all, when none are named) even when their
         outputs are up to date; their upstream stages are still reused when they can be.
+    Each input file is parsed once (``formats.parse_once``): validation and the stages
+    share the parse, which is dropped when the run ends.
     """
+    with parse_once():
+        return _run_trial(config, registry, out_dir, force=force, stages=stages, log=log)
+
+
+def _run_trial(
+    config: TrialConfig,
+    registry: Mapping[str, Stage],
+    out_dir: Path | None,
+    *,
+    force: bool,
+    stages: Iterable[str] | None,
+    log: Callable[[str], None],
+) -> dict[str, Any]:
     out_dir = Path(out_dir) if out_dir is not None else config.root / "dfpipe"
     plan = resolve_stages(registry, stages)
     # The whole trial is checked before any stage starts, so bad input leaves no output.
