@@ -225,9 +225,9 @@ def _tracks_2d(cfg) -> np.ndarray | None:
     """The trial's 2D tracks (F, M, C, 2) in its pixel origin, or None (3D tracks)."""
     if cfg is None or cfg.tracks is None or cfg.tracks_3d:
         return None
-    from ..pointfiles import read_xypts
+    from ..formats import read_tracks  # in the trial's [tracks] format (DeepLabCut, Argus…)
 
-    return read_xypts(cfg.tracks, cfg.cameras.n).data
+    return read_tracks(cfg).data
 
 
 def _rig(T: TrialTables):
