@@ -49,10 +49,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import scipy.sparse
-import scipy.stats
+import scipy.special
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
-from statsmodels.robust.scale import mad
 
 from . import align
 from .camera import Camera, Rig
@@ -60,6 +59,17 @@ from .distortion import Radial2
 from .dlt import from_krt
 
 __all__ = ["WandDataError", "WandOptions", "WandResult", "calibrate_wand"]
+
+# Φ⁻¹(3/4): the MAD of a normal sample is σ times this. statsmodels.robust.scale.mad's
+# normalisation, computed by the same special function; statsmodels and scipy.stats are not
+# imported for it (together they are ~1 s of start-up, see tests/unit/test_wand_stats.py).
+_MAD_NORMAL = float(scipy.special.ndtri(0.75))
+
+
+def _mad(x: np.ndarray, center: float) -> float:
+    """Normalised median absolute deviation about ``center`` (σ for normal data), as
+    ``statsmodels.robust.scale.mad(x, center=center)``."""
+    return float(np.median(np.abs(np.asarray(x, dtype=float) - center)) / _MAD_NORMAL)
 
 
 class WandDataError(ValueError):
@@ -297,7 +307,7 @@ def _pair_pose(
     med = np.median(lengths)
     if not med > 0:
         return None
-    score = float(mad(lengths, center=med) / med)
+    score = _mad(lengths, med) / float(med)
     return score, R, t.ravel() * (length / med), inl
 
 
@@ -856,12 +866,14 @@ def _outliers(r: np.ndarray, J, bundle: _Bundle, opts: WandOptions) -> tuple[np.
         far = np.hypot(r[:, 0], r[:, 1]) > opts.outlier_px
         return np.bincount(group, weights=far, minlength=n_groups) > 0, f"> {opts.outlier_px} px"
     std = r / np.sqrt(1.0 - _point_leverage(J, bundle)).reshape(-1, 2)
-    sigma = max(float(mad(std.ravel(), center=0.0)), opts.sigma_floor_px)
+    sigma = max(_mad(std.ravel(), 0.0), opts.sigma_floor_px)
     chi2 = np.bincount(group, weights=np.sum(r * r, axis=1), minlength=n_groups) / sigma**2
     n_params = np.r_[np.full(bundle.n_wand, 5), np.full(bundle.n_bg, 3)]
     dof = 2 * np.bincount(group, minlength=n_groups) - n_params
-    p = 2 * scipy.stats.norm.sf(opts.outlier_sigmas)
-    limit = scipy.stats.chi2.isf(p, np.maximum(dof, 1))
+    # Two-sided normal tail at outlier_sigmas, and the χ² quantile with that upper tail:
+    # scipy.stats.norm.sf and chi2.isf are these special functions.
+    p = 2 * scipy.special.ndtr(-opts.outlier_sigmas)
+    limit = scipy.special.chdtri(np.maximum(dof, 1), p)
     return (chi2 > limit) & (
         dof > 0
     ), f"χ² above the {opts.outlier_sigmas:g}σ level, σ = {sigma:.3f} px"

@@ -30,8 +30,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.interpolate import BSpline
-from scipy.ndimage import minimum_filter1d
 
 from .angular import omega_euler, omega_quaternion
 
@@ -174,6 +172,8 @@ class SplineSmoother:
                 f"need 1 ≤ penalty_order ≤ degree and n_samples ≥ degree + 2, "
                 f"got degree {k}, penalty_order {m}, n_samples {F}"
             )
+        from scipy.interpolate import BSpline  # here: body.py imports this module at start-up
+
         x = np.arange(F, dtype=float)
         # Knots at the samples, less the k − 1 interior ones nearest the ends (as a
         # not-a-knot end condition does): F basis functions for F samples, so BᵀB is
@@ -290,6 +290,8 @@ def gate_by_pitch(
     omega_e, omega_q : (F, ..., 3); pitch : θ (F, ...), rad. Returns ω (F, ..., 3) and
     use_quaternion (F, ...).
     """
+    from scipy.ndimage import minimum_filter1d  # here: a start-up import otherwise
+
     c = minimum_filter1d(np.abs(np.cos(pitch)), 2 * halfwidth + 1, axis=0, mode="nearest")
     use_q = ~(c > cos_min)
     return np.where(use_q[..., None], omega_q, omega_e), use_q
