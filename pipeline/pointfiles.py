@@ -137,6 +137,27 @@ def _read_text(path: Path) -> str:
         ) from exc
 
 
+def _read_head(path: Path) -> str:
+    """The text of the header line (with its newline) when it can be told apart cheaply,
+    else the whole file's text (``_read_text``, which words any decoding error).
+
+    The header is one line when it holds no quote (a quoted cell may span lines) and ends
+    in LF or CRLF; reading just that line keeps a large file from being decoded when its
+    rows go to the C parser anyway.
+    """
+    try:
+        with open(path, "rb") as fh:
+            head = fh.readline(_HEADER_MAX)
+    except OSError:
+        return _read_text(path)  # words the error
+    if head.endswith(b"\n") and b'"' not in head and b"\r" not in head[:-2]:
+        try:
+            return head.decode("utf-8-sig")
+        except UnicodeDecodeError:
+            pass
+    return _read_text(path)
+
+
 def _blank(record: list[str]) -> bool:
     return len(record) <= 1 and not "".join(record).strip()
 
@@ -187,43 +208,118 @@ def _read_csv(path: Path, header_only: bool = False, text: str | None = None) ->
 
 # The missing-value spellings the C parser is told about (the careful path accepts any case)
 _NA_FAST = ["", "NaN", "nan", "NAN", "NA", "na", "-nan", "+nan", "-NaN", "+NaN"]
-# Any other character in the rows (quotes, other letters) sends a file to the careful path:
-# the C parser would read "TRUE" as 1.
-_NOT_NUMERIC = re.compile(r"[^0-9eE.,+\-\s nNaA]")
+# The only bytes the rows of a file for the C parser may hold: any other (quotes, other
+# letters, non-ASCII) sends a file to the careful path; the C parser would read "TRUE" as 1.
+# _scan deletes the cell bytes first and counts the separators in what is left.
+_CELL_BYTES = b"0123456789eE.+-nNaA \t\f\v"
+_SEPARATORS = b",\n\r"
+_WHITE = b" \t\n\r\f\v"
+_CHUNK = 1 << 24  # bytes per read while scanning a file for the fast path
+_HEADER_MAX = 1 << 24  # a longer first line is not a point-file header (careful path)
 
 
-def _fast_values(text: str) -> tuple[list[str], np.ndarray] | None:
+def _data_end(chunk: bytes) -> int:
+    """Length of ``chunk`` without its trailing white space (copies only a short tail)."""
+    tail = len(chunk[-256:].rstrip(_WHITE))
+    if tail:
+        return len(chunk) - min(len(chunk), 256) + tail
+    return len(chunk.rstrip(_WHITE))
+
+
+def _scan(path: Path) -> tuple[str, int] | None:
+    """(header line, data rows) of a file the C parser can read as is, else None.
+
+    Clean: a UTF-8 header line ending in a newline; rows of only ``_CELL_BYTES`` and
+    ``_SEPARATORS``, lines ending in LF or CRLF (not a lone CR), every row as many commas
+    as the header (checked by the total: the caller has pandas refuse any row with more
+    fields), no empty line before the last row. Read in chunks, so the check costs no
+    memory.
+    """
+    with open(path, "rb") as fh:
+        head = fh.readline(_HEADER_MAX)
+        if not head.endswith(b"\n"):
+            return None
+        try:
+            header = head.decode("utf-8-sig").rstrip("\r\n")
+        except UnicodeDecodeError:
+            return None
+        commas = lf = cr = crlf = trail_lf = 0
+        seen_data = prev_cr = False
+        while chunk := fh.read(_CHUNK):
+            seps = chunk.translate(None, _CELL_BYTES)  # a few % of the chunk
+            if seps.translate(None, _SEPARATORS):
+                return None
+            commas += seps.count(b",")
+            lf += seps.count(b"\n")
+            n_cr = seps.count(b"\r")
+            if n_cr or prev_cr:
+                cr += n_cr
+                crlf += chunk.count(b"\r\n") + (prev_cr and chunk[:1] == b"\n")
+                prev_cr = chunk.endswith(b"\r")
+            end = _data_end(chunk)  # newlines after it are trailing (so far)
+            if end:
+                seen_data, trail_lf = True, chunk.count(b"\n", end)
+            else:
+                trail_lf += chunk.count(b"\n")
+    n = header.count(",")
+    rows = lf - trail_lf + 1 if seen_data else 0
+    if cr != crlf or n == 0 or rows == 0 or commas != n * rows:
+        return None
+    return header, rows
+
+
+def _fast_values(path: Path) -> tuple[list[str], np.ndarray] | None:
     """Header and (R, K) values of a clean point file by pandas' C parser, else None.
 
-    Clean: no quotes, every row with as many fields as the header, every cell a number
-    within the bound or a common missing spelling. The C parser reads such a file several
-    times faster than the careful path (``_read_csv`` + ``_numbers``), which decides, and
-    words the error, for anything else: None sends the caller there.
+    Clean (``_scan``): no quotes, every row with as many fields as the header, every cell a
+    number within the bound or a common missing spelling. The C parser reads such a file
+    several times faster than the careful path (``_read_csv`` + ``_numbers``), which
+    decides, and words the error, for anything else: None sends the caller there. The file
+    goes to pandas by its path, never as one string, so reading it needs about the memory
+    of ``pandas.read_csv`` itself.
     """
-    body = text[text.find("\n") + 1 :]
-    if _NOT_NUMERIC.search(body):  # quotes, letters of words like TRUE: the careful path
+    scanned = _scan(path)
+    if scanned is None:
         return None
-    lines = text.splitlines()
-    while lines and not lines[-1].strip():
-        lines.pop()
-    n = lines[0].count(",") if lines else 0
-    if len(lines) < 2 or n == 0 or any(line.count(",") != n for line in lines[1:]):
-        return None  # short, long or empty rows: the careful path names the line
+    header, rows = scanned
     try:
         df = pd.read_csv(
-            io.StringIO(text),
+            path,
             header=0,
             dtype=np.float64,
             engine="c",
             na_values=_NA_FAST,
             keep_default_na=False,
+            encoding="utf-8-sig",
         )
     except (ValueError, pd.errors.ParserError):
-        return None  # a cell that is not a number, or another spelling: the careful path
-    values = df.to_numpy(dtype=float)
-    if values.shape != (len(lines) - 1, n + 1) or (np.abs(values) > float(_BOUND)).any():
+        return None  # a cell that is not a number, a row with more fields: the careful path
+    cols = [c.strip().strip('"') for c in header.split(",")]
+    # A first row with more fields than the header becomes pandas' index: not a RangeIndex.
+    if not isinstance(df.index, pd.RangeIndex) or df.shape != (rows, len(cols)):
         return None
-    return [c.strip().strip('"') for c in lines[0].split(",")], values
+    # pandas keeps one block per column: move them into one (R, K) array one at a time, so
+    # that the copy never holds the file twice (df.to_numpy() would).
+    columns = [df.iloc[:, j].to_numpy(dtype=float) for j in range(len(cols))]  # no copies
+    del df
+    values = np.empty((rows, len(cols)))
+    step = 16  # columns per copy: 128-byte runs of each row, one small temporary
+    for j in range(0, len(cols), step):
+        block = columns[j : j + step]
+        columns[j : j + step] = [None] * len(block)  # each column is freed once copied
+        values[:, j : j + len(block)] = np.stack(block, axis=1)
+        del block
+    if not _within_bound(values):
+        return None
+    return cols, values
+
+
+def _within_bound(values: np.ndarray) -> bool:
+    """Every non-NaN value within ±``_BOUND`` (NaN-ignoring max and min: no temporary)."""
+    if not values.size:
+        return True
+    hi, lo = np.fmax.reduce(values, axis=None), np.fmin.reduce(values, axis=None)
+    return bool(np.isnan(hi) or (hi <= float(_BOUND) and lo >= -float(_BOUND)))
 
 
 def _load(
@@ -231,19 +327,20 @@ def _load(
 ) -> tuple[_Csv | Path, list[str], np.ndarray, np.ndarray]:
     """(split file or its path, names, index, (R, K) values) of a point file; TrialError if bad.
 
-    The file is decoded once; its header goes through ``layout`` (header columns → point
-    names and column index, or a TrialError) before any row is split or parsed, so a file
-    with the wrong layout (another delimiter, say) gets a header error, not a cell error.
-    The split file comes back only from the careful path; where the fast one sufficed, the
-    path stands in for it (``_check_whole`` splits the file only to word an error).
+    The header goes through ``layout`` (header columns → point names and column index, or a
+    TrialError) before any row is split or parsed, so a file with the wrong layout (another
+    delimiter, say) gets a header error, not a cell error. A clean file is then read by the
+    C parser (``_fast_values``) without being decoded here; anything else is decoded once
+    and split by the careful path, which comes back with the split file. Where the fast one
+    sufficed, the path stands in for it (``_check_whole`` splits the file only to word an
+    error).
     """
-    text = _read_text(path)
-    cols = _read_csv(path, header_only=True, text=text).cols
+    cols = _read_csv(path, header_only=True, text=_read_head(path)).cols
     names, index = layout(cols)
-    fast = _fast_values(text)
+    fast = _fast_values(path)
     if fast is not None and fast[0] == cols:  # a quoted comma in the header: careful path
         return path, names, index, fast[1]
-    t = _read_csv(path, text=text)
+    t = _read_csv(path)
     return t, names, index, _numbers(t)
 
 
@@ -287,7 +384,7 @@ def _check_whole(t: _Csv | Path, values: np.ndarray, index: np.ndarray, rule: st
     """
     if not len(values):
         return
-    seen = ~np.isnan(values[:, index])  # (R, ..., n)
+    seen = ~np.isnan(values)[:, index]  # (R, ..., n)
     partial = (seen.any(axis=-1) & ~seen.all(axis=-1)).reshape(len(values), -1)
     if not partial.any():
         return
@@ -419,6 +516,14 @@ def _layout_3d(path: Path, cols: list[str]) -> tuple[list[str], np.ndarray]:
     return names, index
 
 
+def _arrange(values: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """(R, K) file columns → (R, *index.shape) by the column index: a view when the file's
+    columns are already in that order (DLTdv writes them so), else a copy."""
+    if np.array_equal(index.ravel(), np.arange(values.shape[1])) and values.flags.c_contiguous:
+        return values.reshape(len(values), *index.shape)
+    return values[:, index]
+
+
 def read_xypts_header(path: str | Path, n_cameras: int) -> tuple[str, ...]:
     """Point names of an xypts file, checking its header against the camera count."""
     path = Path(path)
@@ -431,7 +536,7 @@ def read_xypts(path: str | Path, n_cameras: int) -> PointTable:
     path = Path(path)
     t, names, index, values = _load(path, lambda cols: _layout_2d(path, cols, n_cameras))
     _check_whole(t, values, index, _PIXEL_PAIR)
-    return PointTable(path, values[:, index], tuple(names))
+    return PointTable(path, _arrange(values, index), tuple(names))
 
 
 def read_xyz(path: str | Path) -> PointTable:
@@ -439,7 +544,7 @@ def read_xyz(path: str | Path) -> PointTable:
     path = Path(path)
     t, names, index, values = _load(path, lambda cols: _layout_3d(path, cols))
     _check_whole(t, values, index, "a 3D point has all of X, Y and Z or none")
-    return PointTable(path, values[:, index], tuple(names))
+    return PointTable(path, _arrange(values, index), tuple(names))
 
 
 def read_dlt(path: str | Path, n_cameras: int | None = None) -> np.ndarray:

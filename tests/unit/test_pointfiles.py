@@ -359,13 +359,15 @@ def test_xyz_point_has_all_coordinates_or_none(tmp_path):
         "1,2,NaN,NaN\n,,,\n5e-3,-6.25e+2,7,8\n",
         "1,2,3,4\r\n5,6,nan,nan\r\n\r\n\n",  # CRLF, empty lines at the end
         "1,2,NA,NA\n-nan,+nan,3,4\n",
+        "1,2,3,4\n5,6,7,8",  # no newline after the last row
+        "1,2,3,4\n5,6,7,8\n  \n\t\n",  # white space after the last row
     ],
 )
 def test_fast_path_reads_clean_files_as_the_careful_path_does(tmp_path, body):
-    from dfpipe.pipeline.pointfiles import _fast_values, _numbers, _read_csv, _read_text
+    from dfpipe.pipeline.pointfiles import _fast_values, _numbers, _read_csv
 
     path = _write(tmp_path, XY2 + body)
-    fast = _fast_values(_read_text(path))
+    fast = _fast_values(path)
     assert fast is not None  # clean: taken by the C parser
     careful = _read_csv(path)
     assert fast[0] == careful.cols
@@ -373,11 +375,41 @@ def test_fast_path_reads_clean_files_as_the_careful_path_does(tmp_path, body):
 
 
 @pytest.mark.parametrize("body", ["1,2,3\n", '1,"2",3,4\n', "1,TRUE,3,4\n", "1,inf,3,4\n",
-                                  "1,2,3,4\n\n5,6,7,8\n", "1,2e10,3,4\n"])  # fmt: skip
+                                  "1,2,3,4\n\n5,6,7,8\n", "1,2e10,3,4\n", "1,-2e10,3,4\n",
+                                  "1,2,3,4\r5,6,7,8\r",  # lone CR line ends
+                                  "1,2,3\n5,6,7,8,9\n",  # a short and a long row: same commas
+                                  "1,2,3,4,5\n5,6,7\n",  # the long one first (pandas' index)
+                                  "1,2,3,4\n5,6,7,8\n\u00e9\n",  # not ASCII
+                                  ""])  # fmt: skip
 def test_fast_path_leaves_anything_else_to_the_careful_path(tmp_path, body):
-    from dfpipe.pipeline.pointfiles import _fast_values, _read_text
+    from dfpipe.pipeline.pointfiles import _fast_values
 
-    assert _fast_values(_read_text(_write(tmp_path, XY2 + body))) is None
+    assert _fast_values(_write(tmp_path, XY2 + body)) is None
+
+
+def test_fast_path_scans_in_chunks(tmp_path, monkeypatch):
+    # Chunk boundaries inside CRLF pairs and inside trailing white space change nothing.
+    from dfpipe.pipeline import pointfiles
+
+    rows = "".join(f"{i},{i + 0.5},NaN,{-i}e-2\r\n" for i in range(40)) + "\r\n \r\n"
+    path = _write(tmp_path, "\ufeff" + XY2.replace("\n", "\r\n") + rows)  # with a BOM
+    whole = pointfiles._fast_values(path)
+    for chunk in (1, 2, 3, 7, 64):
+        monkeypatch.setattr(pointfiles, "_CHUNK", chunk)
+        fast = pointfiles._fast_values(path)
+        assert fast is not None and fast[0] == whole[0]
+        np.testing.assert_array_equal(fast[1], whole[1])
+    assert whole[1].shape == (40, 4) and whole[1][39].tolist()[:2] == [39.0, 39.5]
+
+
+def test_a_non_ascii_header_takes_the_fast_path(tmp_path):
+    from dfpipe.pipeline.pointfiles import _fast_values
+
+    header = "flügel_cam1_X,flügel_cam1_Y,flügel_cam2_X,flügel_cam2_Y\n"
+    fast = _fast_values(_write(tmp_path, header + "1,2,3,4\n"))
+    assert fast is not None and fast[0][0] == "flügel_cam1_X"
+    t = read_xypts(_write(tmp_path, header + "1,2,3,4\n"), 2)
+    assert t.names == ("flügel",) and t.data.shape == (1, 1, 2, 2)
 
 
 def test_a_quoted_header_reads_the_same_by_either_path(tmp_path):
