@@ -23,6 +23,8 @@ from .dlt import project as project_dlt
 
 __all__ = ["AUTO", "Triangulation", "pixel_noise", "reprojection_distance", "triangulate"]
 
+_BLOCK = 8192  # points per block of the all-camera solve: its temporaries stay in L2 cache
+
 
 @dataclass(frozen=True)
 class Triangulation:
@@ -273,6 +275,22 @@ def _drop_one(
     return best_c, best_X, best_d
 
 
+def _solve_all(L: np.ndarray, clean: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """All-camera points (N, 3) and reprojection distances (N, C), NaN where unseen.
+
+    Points are independent: blocks of ``_BLOCK`` keep every temporary in cache (in one
+    piece, 3.9 million points took 1.8x the time per point of blocks).
+    """
+    N = clean.shape[0]
+    X = np.empty((N, 3))
+    d = np.empty((N, L.shape[0]))
+    for a in range(0, N, _BLOCK):
+        b = min(a + _BLOCK, N)
+        X[a:b] = _solve(L, clean[a:b], w[a:b])
+        d[a:b] = np.where(w[a:b] > 0, reprojection_distance(L, X[a:b], clean[a:b]), np.nan)
+    return X, d
+
+
 def triangulate(
     L: np.ndarray, uv: np.ndarray, *, outlier_px: float | str | None = None
 ) -> Triangulation:
@@ -312,8 +330,7 @@ def triangulate(
     flat = uv.reshape(-1, C, 2)
     w = np.isfinite(flat).all(axis=-1).astype(float)
     clean = np.where(w[..., None] > 0, flat, 0.0)
-    X = _solve(L, clean, w)
-    d = np.where(w > 0, reprojection_distance(L, X, clean), np.nan)
+    X, d = _solve_all(L, clean, w)
     dropped = np.full(flat.shape[0], -1)
 
     thr = None

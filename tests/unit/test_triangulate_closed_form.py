@@ -40,3 +40,24 @@ def test_single_view_and_parallel_rays_are_nan(rig3):
 def test_shape_errors_name_shapes(rig3):
     with pytest.raises(ValueError, match=r"\(C, 11\).*\(\.\.\., C, 2\)"):
         triangulate(rig3, np.zeros((5, 2, 2)))
+
+
+@pytest.mark.parametrize("rule", [3.0, "auto"])
+def test_blocks_give_the_whole_array_result(rig3, monkeypatch, rule):
+    # Points are triangulated in blocks (cache size); blocks that split the points anywhere,
+    # outlier drops included, give exactly what one block of all of them gives.
+    from dfpipe.calibration import triangulate as tri_mod
+
+    rng = np.random.default_rng(4)
+    X = rng.uniform(-75, 75, (7, 11, 3))
+    uv = project(rig3, X) + rng.normal(0, 0.5, (7, 11, 3, 2))
+    uv[rng.random((7, 11, 3)) < 0.15] = np.nan
+    uv[rng.random((7, 11)) < 0.1, 1] += 20.0  # outliers in camera 2
+    monkeypatch.setattr(tri_mod, "_BLOCK", 10**9)
+    whole = triangulate(rig3, uv, outlier_px=rule)
+    assert whole.n_dropped > 0
+    for block in (1, 5, 13, 76):
+        monkeypatch.setattr(tri_mod, "_BLOCK", block)
+        part = triangulate(rig3, uv, outlier_px=rule)
+        for field in ("xyz", "residual_px", "n_cams", "dropped", "reproj_px"):
+            np.testing.assert_array_equal(getattr(part, field), getattr(whole, field))
