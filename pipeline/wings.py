@@ -85,7 +85,7 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 
 def line_directions(points: np.ndarray, order: np.ndarray | None = None) -> np.ndarray:
-    """Direction (F, 3) of the SVD line through each frame's points (F, N, 3).
+    """Direction (F, 3) of the least-squares (SVD) line through each frame's points (F, N, 3).
 
     Points with NaN are left out; frames with fewer than two points give NaN. With
     ``order`` (N,) the direction is signed so that the points' projections increase with
@@ -97,7 +97,11 @@ def line_directions(points: np.ndarray, order: np.ndarray | None = None) -> np.n
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(ok[..., None], p, 0.0).sum(axis=1) / n[:, None]
     X = np.where(ok[..., None], p - mean[:, None, :], 0.0)
-    v = np.linalg.svd(X, full_matrices=False)[2][:, 0, :]  # (F, 3): largest singular vector
+    # The largest right singular vector of X is the top eigenvector of its 3 × 3 scatter
+    # XᵀX: batched eigh of the scatter is ~2× faster than SVDs of the (N, 3) point sets, and
+    # as accurate for a line (error ~ eps · λ1 / (λ1 − λ2), the points' spread along the
+    # line against across it).
+    v = np.linalg.eigh(np.einsum("fni,fnj->fij", X, X))[1][:, :, -1]  # (F, 3)
     if order is not None:
         w = np.asarray(order, dtype=float)
         # The projections' covariance with the order: positive → increasing along v.

@@ -215,3 +215,21 @@ def test_pose_from_quaternion_is_scalar_first_and_lab_to_body_inverts_it():
     np.testing.assert_allclose(lab_to_body(lab, com, R_LB), body, atol=1e-12)
     with pytest.raises(ValueError, match=r"shape \(F, 4\)"):
         pose_from_quaternion(np.zeros((3, 3)))
+
+
+def test_line_directions_equal_the_svd_line_on_noisy_points():
+    # The scatter's top eigenvector is the SVD line (the method before): 2-5 points, gaps.
+    rng = np.random.default_rng(8)
+    F = 500
+    d = rng.normal(size=(F, 1, 3))
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    pts = rng.uniform(-20, 20, (F, 5, 1)) * d + rng.normal(0, 0.3, (F, 5, 3))
+    pts[rng.random((F, 5)) < 0.3] = np.nan
+    v = line_directions(pts)
+    for f in range(F):
+        p = pts[f][np.isfinite(pts[f]).all(axis=1)]
+        if len(p) < 2:
+            assert np.isnan(v[f]).all()
+            continue
+        ref = np.linalg.svd(p - p.mean(axis=0))[2][0]
+        assert abs(abs(ref @ v[f]) - 1) < 1e-12
