@@ -278,8 +278,23 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+# BLAS thread pools, capped before numpy is first imported: dfpipe's matrix products are
+# tall and thin (N × 3 Jacobians and point sets), where OpenBLAS's threads cost more CPU
+# than they save (15× for an (N, 3) @ (3, 3) product on 2 busy cores), and batch runs use
+# one process per core. A value the user set is kept. (Not OMP_NUM_THREADS: pyarrow sizes
+# its own thread pool by it.)
+_BLAS_THREADS = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def _single_threaded_blas() -> None:
+    if "numpy" not in sys.modules:  # later it would have no effect
+        for var in _BLAS_THREADS:
+            os.environ.setdefault(var, "1")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit code."""
+    _single_threaded_blas()
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
