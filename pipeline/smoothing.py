@@ -278,6 +278,20 @@ def _fit_each(
     return out
 
 
+def _nanmedian0(a: np.ndarray) -> np.ndarray:
+    """``np.nanmedian(a, axis=0)`` of (F, K), bit for bit, without its warning for an
+    all-NaN column (NaN there): the finite values sort first, and the median is the mean of
+    the middle one or two. numpy takes its masked-array path for short series, 9× slower
+    on the benchmark's 200-sample blocks."""
+    s = np.sort(a, axis=0)  # NaN last
+    n = np.count_nonzero(~np.isnan(a), axis=0)
+    lo = np.take_along_axis(s, np.maximum((n - 1) // 2, 0)[None], axis=0)[0]
+    hi = np.take_along_axis(s, np.maximum(n // 2, 0)[None], axis=0)[0]
+    med = (lo + hi) / 2
+    med[n == 0] = np.nan
+    return med
+
+
 def _robust_fit(fit, y, valid, n: int, min_points: int, robust_iters: int) -> np.ndarray:
     """``fit`` with unit weights, then ``robust_iters`` bisquare reweightings (Cleveland
     1979: scale 6 × median |residual| per series) → (3, F, K); NaN where not valid.
@@ -288,7 +302,7 @@ def _robust_fit(fit, y, valid, n: int, min_points: int, robust_iters: int) -> np
     out = fit(y, valid, g, n, min_points, True)
     for _ in range(robust_iters):
         resid = np.abs(y - out[0])
-        s = 6.0 * np.nanmedian(np.where(valid, resid, np.nan), axis=0)
+        s = 6.0 * _nanmedian0(np.where(valid, resid, np.nan))
         with np.errstate(invalid="ignore", divide="ignore"):
             u = resid / np.where(s > 0, s, np.inf)
         g = np.where(valid & (u < 1), (1 - u**2) ** 2, 0.0)

@@ -145,3 +145,16 @@ def test_sparse_data_gives_nan_not_extrapolation():
     y[50:53, 0] = 1.0  # three isolated samples: too few for a cubic
     s = lowess(y, DT, 21)
     assert np.isnan(s.value).all()
+
+
+def test_robust_scale_median_is_numpys_nanmedian():
+    from dfpipe.pipeline.smoothing import _nanmedian0
+
+    rng = np.random.default_rng(2)
+    for F, K in [(200, 163), (7, 5), (2000, 3), (1, 4), (2, 2)]:
+        a = np.abs(rng.normal(size=(F, K)))
+        a[rng.random((F, K)) < 0.2] = np.nan
+        a[:, 0] = np.nan  # all NaN: NaN (numpy warns; the smoother does not)
+        with np.errstate(all="ignore"), pytest.warns(RuntimeWarning):
+            ref = np.nanmedian(a, axis=0)
+        np.testing.assert_array_equal(_nanmedian0(a), ref)
