@@ -158,28 +158,30 @@ def omega_markers(r: np.ndarray, r_dot: np.ndarray, R: np.ndarray) -> np.ndarray
     """
     d = r[:, 1:] - r[:, :1]  # (F, M−1, 3)
     v = r_dot[:, 1:] - r_dot[:, :1]
-    # ω × d = −S(d) ω, so each marker adds the rows −S(d_i) ω = v_i.
-    z = np.zeros(d.shape[:2])
-    S = np.stack(
-        [
-            np.stack([z, -d[..., 2], d[..., 1]], axis=-1),
-            np.stack([d[..., 2], z, -d[..., 0]], axis=-1),
-            np.stack([-d[..., 1], d[..., 0], z], axis=-1),
-        ],
-        axis=-2,
-    )  # (F, M−1, 3, 3): S(d) with S(d) x = d × x
-    A = -S.reshape(S.shape[0], -1, 3)
-    b = v.reshape(v.shape[0], -1)
-    AtA = np.einsum("fki,fkj->fij", A, A)
-    Atb = np.einsum("fki,fk->fi", A, b)
+    # ω × d_i = v_i for every marker: −S(d_i) ω = v_i, S(d) x = d × x. The normal equations
+    # in closed form, N = Σ S(d_i)ᵀ S(d_i) = Σ (|d_i|² I − d_i d_iᵀ) and Σ S(d_i) v_i =
+    # Σ d_i × v_i, solved by the adjugate: elementwise over frames, where batched LAPACK
+    # pays its per-matrix overhead on 3 × 3 systems.
+    dd = np.einsum("fmi,fmj->fij", d, d)
+    N = np.einsum("fii->f", dd)[:, None, None] * np.eye(3) - dd
+    rhs = np.cross(d, v).sum(axis=1)
+    (a, b, c), (_, e, f), (_, _, i) = (N[:, k, :].T for k in range(3))
+    A00, A01, A02 = e * i - f * f, c * f - b * i, b * f - c * e
+    A11, A12, A22 = a * i - c * c, b * c - a * f, a * e - b * b
+    det = a * A00 + b * A01 + c * A02
     out = np.full((r.shape[0], 3), np.nan)
-    ok = np.isfinite(AtA).all(axis=(1, 2)) & np.isfinite(Atb).all(axis=1)
+    ok = np.isfinite(det) & np.isfinite(rhs).all(axis=1)
     # Collinear markers leave ω along their line undetermined. The test is relative
     # (det against (trace/3)³, both ∝ |d|⁶) so that it does not depend on the length unit.
-    scale = (np.trace(AtA[ok], axis1=1, axis2=2) / 3.0) ** 3
-    ok[ok] &= np.abs(np.linalg.det(AtA[ok])) > 1e-12 * scale
-    w_lab = np.linalg.solve(AtA[ok], Atb[ok][..., None])[..., 0]
-    out[ok] = np.einsum("fji,fj->fi", R[ok], w_lab)
+    scale = ((a + e + i) / 3.0) ** 3
+    ok &= np.abs(np.where(ok, det, 0.0)) > 1e-12 * np.where(ok, scale, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x, y, z = rhs.T / np.where(ok, det, np.nan)
+        w_lab = np.stack(
+            [A00 * x + A01 * y + A02 * z, A01 * x + A11 * y + A12 * z, A02 * x + A12 * y + A22 * z],
+            axis=1,
+        )
+    out[ok] = np.einsum("fji,fj->fi", R[ok], w_lab[ok])
     return out
 
 

@@ -123,3 +123,18 @@ def test_omega_markers_does_not_depend_on_the_length_unit():
     line = np.array([[0, 0, 0], [8e-3, 0, 0], [16e-3, 0, 0]])
     r = np.einsum("fij,mj->fmi", R, line)
     assert np.isnan(omega_markers(r, np.cross(w_lab[:, None], r), R)).all()
+
+
+def test_omega_markers_is_the_least_squares_solution_of_noisy_markers():
+    # The closed-form normal equations against lstsq of the stacked rows v_i = ω × d_i.
+    rng = np.random.default_rng(6)
+    F, M = 50, 4
+    R = Rotation.random(F, random_state=7).as_matrix()
+    r = rng.normal(size=(F, M, 3)) * 10
+    r_dot = rng.normal(size=(F, M, 3)) * 100
+    w = omega_markers(r, r_dot, R)
+    for f in range(F):
+        d, v = r[f, 1:] - r[f, 0], r_dot[f, 1:] - r_dot[f, 0]
+        A = np.concatenate([np.cross(di, np.eye(3)) for di in d])  # A ω stacks ω × d_i
+        w_lab = np.linalg.lstsq(A, v.ravel(), rcond=None)[0]
+        np.testing.assert_allclose(w[f], R[f].T @ w_lab, rtol=1e-10, atol=1e-10)
