@@ -1,0 +1,314 @@
+"""Wingbeat-aware smoothing: local fits of a cubic trend plus wingbeat harmonics (issue 13).
+
+A flying dragonfly's body oscillates at the wingbeat frequency f (pitch ±1–2°, heave,
+rolling and yawing a little), locked to the wings. The thesis's LOWESS (``smoothing.lowess``,
+a local cubic over 0.8 wingbeat) must keep its window short enough to follow that
+oscillation, so it keeps most of the noise too. Here each local fit knows the oscillation:
+at sample i the n samples of its window are fitted by weighted least squares with
+
+    y(i + k) ≈ Σ_{p=0..3} β_p u^p + Σ_{m=1..H} (a_m cos(2π m f k dt) + b_m sin(2π m f k dt)),
+
+u = k / h (h one sample more than the window's largest |k|), tricube weights in u, so a
+window of several wingbeats averages the noise away without erasing the wingbeat motion.
+Value, first and second derivative at i come from the same fit (β_0 + Σ a_m, β_1 / h +
+Σ 2π m f b_m, 2 β_2 / h² − Σ (2π m f)² a_m, per sample, then per s).
+
+The fit at i is linear in the data: in the interior, where the window is gap-free, it is
+one fixed kernel per output (value, d1, d2), applied to the whole series by correlation
+(FFT); windows with gaps and the (n − 1)/2 samples at each end (whose windows are shifted
+inward, as in ``smoothing.lowess``) solve their own P × P systems, P = 4 + 2H, from
+correlations of the validity mask with the moment kernels. NaN input stays NaN, as do
+samples whose window holds fewer than ``min_points`` valid samples or does not determine
+the fit.
+
+``choose`` picks the window and H by generalised cross-validation (GCV) over a grid:
+GCV = mean residual² / (1 − L_ii)², L_ii the weight the fit gives a sample's own value.
+The residual holds the noise and whatever the model misses, so the chosen window grows
+with the noise and shrinks where the motion departs from "trend plus wingbeat harmonics".
+
+Arrays: y (F, ...) with time on axis 0, samples uniform in time; dt in s.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+
+from .smoothing import Smoothed, _correlate, _tricube
+
+__all__ = ["Choice", "choose", "harmonic_smooth", "max_harmonics", "n_params"]
+
+_DEG = 3
+#: Harmonics stay below this fraction of the sampling rate (m f < 0.45 fps): above it a
+#: harmonic is sampled too coarsely to tell it from its alias or from the trend.
+_NYQUIST_SHARE = 0.45
+
+
+def n_params(harmonics: int) -> int:
+    """Coefficients of one local fit: the cubic trend and a cosine and sine per harmonic."""
+    return _DEG + 1 + 2 * harmonics
+
+
+def max_harmonics(fps: float, hz: float) -> int:
+    """The most harmonics of the wingbeat ``hz`` that the frame rate ``fps`` resolves."""
+    return max(int(np.floor(_NYQUIST_SHARE * fps / hz)), 0)
+
+
+def _basis(k: np.ndarray, h: np.ndarray, harmonics: int, cps: float) -> np.ndarray:
+    """Design rows (..., n, P) at offsets k (..., n) with poly scale h (...,); cps = f·dt."""
+    u = k / h[..., None]
+    cols = [u**p for p in range(_DEG + 1)]
+    ph = 2.0 * np.pi * cps * k
+    for m in range(1, harmonics + 1):
+        cols += [np.cos(m * ph), np.sin(m * ph)]
+    return np.stack(cols, axis=-1)
+
+
+def _evaluators(h: np.ndarray, harmonics: int, cps: float) -> np.ndarray:
+    """(..., 3, P): value, d/dk and d²/dk² at k = 0 of the fit's coefficients (h (...,))."""
+    h = np.asarray(h, dtype=float)
+    E = np.zeros(h.shape + (3, n_params(harmonics)))
+    E[..., 0, 0] = 1.0
+    E[..., 1, 1] = 1.0 / h
+    E[..., 2, 2] = 2.0 / h**2
+    for m in range(1, harmonics + 1):
+        w = 2.0 * np.pi * cps * m
+        E[..., 0, _DEG - 1 + 2 * m] = 1.0  # cos term at k = 0
+        E[..., 1, _DEG + 2 * m] = w  # d/dk sin(w k) at 0
+        E[..., 2, _DEG - 1 + 2 * m] = -(w**2)  # d²/dk² cos(w k) at 0
+    return E
+
+
+@functools.lru_cache(maxsize=64)
+def _interior(n: int, harmonics: int, cps: float):
+    """The centred window's tricube weights (n,), design (n, P), moment kernels (P, P, n),
+    the gap-free smoother's kernels (3, n) and L_ii (its own-sample weight). Cached."""
+    half = (n - 1) // 2
+    k = np.arange(-half, half + 1, dtype=float)
+    h = np.array(half + 1.0)
+    w = _tricube(k / h)
+    X = _basis(k, h, harmonics, cps)  # (n, P)
+    mom = w * X.T[:, None, :] * X.T[None, :, :]  # (P, P, n)
+    A = mom.sum(axis=2)
+    E = _evaluators(h, harmonics, cps)
+    L = E @ np.linalg.solve(A, X.T * w)  # (3, n)
+    for a in (w, X, mom, L):
+        a.flags.writeable = False
+    return w, X, mom, L, float(L[0, half])
+
+
+@functools.lru_cache(maxsize=64)
+def _edge(n: int, harmonics: int, cps: float):
+    """Rows 0…half−1 (window 0…n−1): weights (half, n), design (half, n, P), evaluators
+    (half, 3, P) and the gap-free kernels (half, 3, n). The last rows are their time
+    reversal. Cached."""
+    half = (n - 1) // 2
+    i = np.arange(half)[:, None]
+    k = (np.arange(n)[None, :] - i).astype(float)
+    h = np.abs(k).max(axis=1) + 1.0
+    w = _tricube(k / h[:, None])
+    X = _basis(k, h, harmonics, cps)
+    E = _evaluators(h, harmonics, cps)
+    XtW = (X * w[:, :, None]).transpose(0, 2, 1)
+    L = E @ np.linalg.solve(XtW @ X, XtW)  # (half, 3, n): the gap-free edge rows' kernels
+    for a in (w, X, E, L):
+        a.flags.writeable = False
+    return w, X, E, L
+
+
+def _solve_rows(A: np.ndarray, B: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """E A⁻¹ B per row: A (R, P, P), B (R, P, K), E (R, 3, P) or (3, P) → (3, R, K).
+
+    Rows whose (Jacobi-scaled) normal matrix is numerically singular (too few distinct
+    samples for the fit) are NaN: no guess.
+    """
+    R = A.shape[0]
+    out = np.full((3, R, B.shape[2]), np.nan)
+    if R == 0:
+        return out
+    d = np.sqrt(np.clip(np.einsum("rpp->rp", A), 1e-300, None))
+    S = A / d[:, :, None] / d[:, None, :]
+    lam = np.linalg.eigvalsh(S)
+    ok = lam[:, 0] > 1e-10 * lam[:, -1]
+    if ok.any():
+        beta = np.linalg.solve(S[ok], B[ok] / d[ok][:, :, None]) / d[ok][:, :, None]
+        if E.ndim == 3:
+            out[:, ok] = np.einsum("rip,rpk->irk", E[ok], beta)
+        else:
+            out[:, ok] = np.einsum("ip,rpk->irk", E, beta)
+    return out
+
+
+def _fit(y: np.ndarray, n: int, harmonics: int, cps: float, min_points: int) -> np.ndarray:
+    """(3, F, K) value, d/dk, d²/dk² (per sample) of the local fits of y (F, K)."""
+    F, K = y.shape
+    half = (n - 1) // 2
+    P = n_params(harmonics)
+    valid = np.isfinite(y)
+    g = valid.astype(float)
+    y0 = np.where(valid, y, 0.0)
+    out = np.full((3, F, K), np.nan)
+    if F < n:
+        return out
+    w, X, mom, L, _ = _interior(n, harmonics, cps)
+    csum = np.concatenate([np.zeros((1, K)), np.cumsum(valid, axis=0)])
+    rows = slice(half, F - half)
+    count = csum[n:] - csum[: F - n + 1]  # (F', K) valid samples per centred window
+    if F - 2 * half > 0:
+        # Gap-free windows: three fixed filters.
+        full = _correlate(y0, L)  # (3, F, K)
+        whole = count == n
+        out[:, rows] = np.where(whole, full[:, rows], np.nan)
+        part = ~whole & valid[rows] & (count >= min_points)
+        if part.any():
+            cols = np.flatnonzero(part.any(axis=0))
+            # Columns with the same gaps (all pose series of a trial) share their moments.
+            first: dict[bytes, int] = {}
+            inv = np.array([first.setdefault(valid[:, c].tobytes(), len(first)) for c in cols])
+            iu = np.unique(inv, return_index=True)[1]
+            Em = _evaluators(np.array(half + 1.0), harmonics, cps)
+            for u_i, c0 in enumerate(cols[iu]):
+                cs = cols[inv == u_i]
+                r = np.flatnonzero(part[:, c0])
+                if r.size == 0:
+                    continue
+                # A[p, q] at each row: correlation of the mask with w·X_p·X_q.
+                Am = _correlate(g[:, [c0]], mom.reshape(P * P, n))[:, half + r, 0]
+                Am = Am.T.reshape(-1, P, P)
+                Bm = _correlate(y0[:, cs], (w * X.T))[:, half + r]  # (P, R, Kc)
+                sub = _solve_rows(Am, np.moveaxis(Bm, 1, 0), Em)
+                out[:, half + r[:, None], cs[None, :]] = sub
+    # The ends: windows 0…n−1 and F−n…F−1, per-row asymmetric fits.
+    we, Xe, Ee, Le = _edge(n, harmonics, cps)
+    for seg, rows_e, flip in (
+        (slice(0, n), np.arange(half), False),
+        (slice(F - n, F), np.arange(F - 1, F - half - 1, -1), True),
+    ):
+        gs, ys = g[seg], y0[seg]
+        if flip:  # time reversal maps the last window onto the first
+            gs, ys = gs[::-1], ys[::-1]
+        first = {}
+        inv = np.array([first.setdefault(gs[:, c].tobytes(), len(first)) for c in range(K)])
+        for u_i in range(len(first)):
+            cs = np.flatnonzero(inv == u_i)
+            ok = valid[rows_e][:, cs] & (gs[:, cs[0]].sum() >= min_points)
+            if gs[:, cs[0]].all():  # a gap-free end window: fixed kernels
+                sub = np.einsum("rin,nk->irk", Le, ys[:, cs])
+                if flip:
+                    sub[1] *= -1.0
+                out[:, rows_e[:, None], cs[None, :]] = np.where(ok, sub, np.nan)
+                continue
+            XtW = (Xe * (we * gs[:, cs[0]][None, :])[:, :, None]).transpose(0, 2, 1)
+            A = XtW @ Xe  # (half, P, P), batched BLAS
+            B = XtW @ ys[:, cs]  # (half, P, Kc)
+            sub = _solve_rows(A, B, Ee)  # (3, half, Kc)
+            if flip:
+                sub[1] *= -1.0  # odd derivative changes sign under time reversal
+            out[:, rows_e[:, None], cs[None, :]] = np.where(ok, sub, np.nan)
+    out[:, ~valid] = np.nan
+    return out
+
+
+def harmonic_smooth(
+    y: np.ndarray,
+    dt: float,
+    window: int,
+    hz: float,
+    harmonics: int,
+    *,
+    min_points: int | None = None,
+) -> Smoothed:
+    """Smooth y along axis 0 by local fits of a cubic plus ``harmonics`` wingbeat harmonics.
+
+    y : (F, ...), NaN for gaps; dt : s; window : samples per local fit (made odd, at most
+    F); hz : the wingbeat frequency, Hz; harmonics : H ≥ 0 (0 is a local cubic with tricube
+    weights, as ``smoothing.lowess``); min_points : fewest valid samples in a window
+    (default max(P + 2, window // 2)). Returns value, d1 (per s), d2 (per s²), y's shape.
+    """
+    y = np.asarray(y, dtype=float)
+    shape = y.shape
+    F = shape[0]
+    n = min(int(window) | 1, F if F % 2 else F - 1)
+    P = n_params(harmonics)
+    if n < P + 2:
+        raise ValueError(f"window must be at least {P + 2} samples for {harmonics} harmonics")
+    min_points = max(P + 2, n // 2) if min_points is None else min_points
+    out = _fit(y.reshape(F, -1), n, harmonics, float(hz) * dt, min_points)
+    return Smoothed(
+        out[0].reshape(shape), (out[1] / dt).reshape(shape), (out[2] / dt**2).reshape(shape)
+    )
+
+
+@dataclass(frozen=True)
+class Choice:
+    """The settings ``choose`` picked: window (samples), harmonics, its GCV score, the
+    residual RMS of that fit (the per-sample noise estimate, y's unit) and every candidate's
+    (window, harmonics, gcv)."""
+
+    window: int
+    harmonics: int
+    gcv: float
+    noise: float
+    scores: tuple[tuple[int, int, float], ...]
+
+
+def _filled(flat: np.ndarray) -> np.ndarray:
+    """Each column's gaps filled by linear interpolation (ends: nearest valid value)."""
+    out = flat.copy()
+    t = np.arange(flat.shape[0])
+    for c in range(flat.shape[1]):
+        ok = np.isfinite(flat[:, c])
+        if ok.any() and not ok.all():
+            out[~ok, c] = np.interp(t[~ok], t[ok], flat[ok, c])
+    return out
+
+
+def choose(
+    y: np.ndarray,
+    dt: float,
+    hz: float,
+    windows: np.ndarray,
+    harmonics: tuple[int, ...],
+) -> Choice:
+    """The window (samples) and number of harmonics with the smallest GCV on y (F, ...).
+
+    GCV = mean residual² / (1 − L_ii)², L_ii the gap-free filter's own-sample weight,
+    over every series of y (they share one choice) and the measured samples at least half
+    the longest window from either end (the same samples for every candidate). For the
+    choice only, gaps are bridged linearly so that every candidate is one fixed filter
+    (the residuals are taken at measured samples only). Candidates whose window is shorter
+    than P + 2 or longer than 2F / 3, or whose harmonics the frame rate does not resolve,
+    are left out. ValueError when none is left or no sample is scored.
+    """
+    y = np.asarray(y, dtype=float)
+    F = y.shape[0]
+    flat = y.reshape(F, -1)
+    valid = np.isfinite(flat)
+    cps = float(hz) * dt
+    top = max_harmonics(1.0 / dt, hz)
+    cands = [
+        (n, H)
+        for H in harmonics
+        if H <= top
+        for n in sorted({int(w) | 1 for w in windows})
+        if n_params(H) + 2 <= n <= 2 * F // 3
+    ]
+    if not cands or not valid.any():
+        raise ValueError("no candidate window fits the series (too short, or no data)")
+    half = (max(n for n, _ in cands) - 1) // 2
+    keep = valid.copy()
+    keep[:half] = keep[F - half :] = False
+    if not keep.any():
+        raise ValueError("no candidate window fits the series (too short, or no data)")
+    filled = _filled(flat)
+    filled = np.where(np.isfinite(filled), filled, 0.0)  # columns without any data
+    scores = []
+    for n, H in cands:
+        _, _, _, L, lii = _interior(n, H, cps)
+        fit = _correlate(filled, L[:1])[0]
+        rss = float(np.mean((flat - fit)[keep] ** 2))
+        scores.append((n, H, rss / (1.0 - lii) ** 2, np.sqrt(rss) / (1.0 - lii)))
+    n, H, gcv, noise = min(scores, key=lambda s: s[2])
+    return Choice(n, H, gcv, float(noise), tuple((a, b, c) for a, b, c, _ in scores))
