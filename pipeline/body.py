@@ -34,13 +34,16 @@ from scipy.spatial.transform import Rotation
 from . import angular
 from .angular import continuous_euler, continuous_quaternion, omega_euler, omega_quaternion
 from .euler import alpha_from_euler, matrix_to_zyx, mirrored
-from .smoothing import lowess
-from .so3 import nearest_rotation
+from .harmonic import harmonic_smooth
+from .smoothing import Smoothed, lowess
+from .so3 import gate_by_pitch, nearest_rotation
 
 __all__ = [
+    "GIMBAL_COS_MIN",
     "BodyKinematics",
     "ComFit",
     "Template",
+    "WingbeatSmoothing",
     "alpha_quaternion",
     "anatomy_template",
     "body_axes",
@@ -55,6 +58,13 @@ __all__ = [
 ]
 
 DOWN = np.array([0.0, 0.0, -1.0])  # gravity in the lab frame (+z up)
+#: Wingbeat smoothing: ω from the quaternion fit wherever |cos pitch| falls below this
+#: within a quarter window. Eq. 4.13 divides the angle rates by cos θ; the Euler fit's
+#: rates grow as 1/cos θ near the pole and its errors with them. Tuned on seeds 100–105
+#: (small arena and Immelmann, workflows/bench_accuracy.py's flights): any bound from 0.5
+#: to 0.9 takes the Immelmann's ω_y from 6.4 % (no gate) to 3.6 % and leaves level flight
+#: (pitch ~30°) as it is; 0.7 (pitch within ~45° of the pole) is in the middle.
+GIMBAL_COS_MIN = 0.7
 MIN_HANG_SPREAD_DEG = 5.0  # hang lines closer to parallel than this do not locate a point
 
 
@@ -345,6 +355,22 @@ def continuous_euler_guided(
 
 
 @dataclass(frozen=True)
+class WingbeatSmoothing:
+    """The wingbeat-aware smoother's settings (``harmonic.harmonic_smooth``).
+
+    hz : the wingbeat frequency, Hz; window, harmonics : of the orientation series (the
+    quaternion and the Euler angles share them, so that their ω agree); com_window,
+    com_harmonics : of the centre of mass. Windows in samples.
+    """
+
+    hz: float
+    window: int
+    harmonics: int
+    com_window: int
+    com_harmonics: int
+
+
+@dataclass(frozen=True)
 class BodyKinematics:
     """Smoothed body kinematics, per frame (F frames; NaN where there is no pose).
 
@@ -385,6 +411,7 @@ def body_kinematics(
     robust_iters: int = 0,
     abs_tol: float | None = None,
     rel_tol: float | None = None,
+    wingbeat: WingbeatSmoothing | None = None,
 ) -> BodyKinematics:
     """Smooth the raw pose series and take its rates (thesis §4.1.8, §4.1.9).
 
@@ -406,6 +433,11 @@ def body_kinematics(
     (``angular.choose_omega`` with ``angular.OMEGA_AGREE_ABS``/``_REL`` unless given),
     else the quaternion's.
 
+    ``wingbeat`` (dfpipe's default through the body stage): every series is smoothed by
+    ``harmonic.harmonic_smooth`` at its settings instead (``window`` and ``robust_iters``
+    are then unused), and ω is also the quaternion's wherever |cos pitch| < GIMBAL_COS_MIN
+    within a quarter window (the Z-Y-X chart is ill-conditioned there).
+
     R_LB : (F, 3, 3); com : (F, 3) lab (NaN allowed: gaps); dt : s; window : samples.
     """
     R_LB = np.asarray(R_LB, dtype=float)
@@ -413,23 +445,42 @@ def body_kinematics(
         raise ValueError(f"R_LB needs shape (F, 3, 3), got {R_LB.shape}")
     abs_tol = angular.OMEGA_AGREE_ABS if abs_tol is None else abs_tol
     rel_tol = angular.OMEGA_AGREE_REL if rel_tol is None else rel_tol
-    kw = dict(robust_iters=robust_iters)
 
-    c = lowess(np.asarray(com, dtype=float), dt, window, **kw)
-    q = lowess(continuous_quaternion(R_LB), dt, window, **kw)
+    def smooth(y: np.ndarray, com_series: bool = False) -> Smoothed:
+        if wingbeat is None:
+            return lowess(y, dt, window, robust_iters=robust_iters)
+        n, H = (
+            (wingbeat.com_window, wingbeat.com_harmonics)
+            if com_series
+            else (wingbeat.window, wingbeat.harmonics)
+        )
+        return harmonic_smooth(y, dt, n, wingbeat.hz, H)
+
+    c = smooth(np.asarray(com, dtype=float), com_series=True)
+    q = smooth(continuous_quaternion(R_LB))
     # The Euler branch is decided on the smoothed rotation (see continuous_euler_guided).
     R_ref = np.full(R_LB.shape, np.nan)
     ok = np.isfinite(q.value).all(axis=1)
     if ok.any():
         R_ref[ok] = Rotation.from_quat(q.value[ok][:, [1, 2, 3, 0]]).as_matrix()
-    angles, _ = continuous_euler_guided(R_LB, R_ref, max(window // 4, 1))
-    e = lowess(angles, dt, window, **kw)
+    n_orient = window if wingbeat is None else wingbeat.window
+    angles, _ = continuous_euler_guided(R_LB, R_ref, max(n_orient // 4, 1))
+    e = smooth(angles)
 
     w_e = omega_euler(e.value, e.d1)
     a_e = alpha_from_euler(e.value, e.d1, e.d2)
     w_q = omega_quaternion(q.value, q.d1)
     a_q = alpha_quaternion(q.value, q.d1, q.d2)
     omega, use_q = angular.choose_omega(w_e, w_q, abs_tol=abs_tol, rel_tol=rel_tol)
+    if wingbeat is not None:
+        # Near gimbal lock the quaternion's ω, whatever the agreement test says.
+        with np.errstate(invalid="ignore"):
+            pitch = np.where(np.isfinite(e.value[:, 1]), e.value[:, 1], 0.0)
+        _, near_pole = gate_by_pitch(
+            w_e, w_q, pitch, cos_min=GIMBAL_COS_MIN, halfwidth=max(n_orient // 8, 1)
+        )
+        use_q = (use_q | near_pole) & np.isfinite(w_q).all(axis=1)
+        omega = np.where(use_q[:, None], w_q, w_e)
     alpha = np.where(use_q[:, None], a_q, a_e)
     with np.errstate(invalid="ignore"):
         mirrored = np.cos(e.value[:, 1]) < 0
@@ -448,5 +499,5 @@ def body_kinematics(
         omega=omega,
         use_quaternion=use_q,
         alpha=alpha,
-        window=int(window),
+        window=int(n_orient),
     )

@@ -21,6 +21,7 @@ from typing import Any
 from .errors import TrialError
 
 __all__ = [
+    "BODY_METHODS",
     "ORIGINS",
     "STATIONS",
     "WINGS",
@@ -39,6 +40,8 @@ WINGS = ("LF", "RF", "LH", "RH")
 STATIONS = ("inner", "mid", "outer")
 UNITS = ("mm", "m")
 DISTORTIONS = ("none", "radial2")
+#: [smoothing] body_method: dfpipe's wingbeat-aware smoother, or the thesis's LOWESS.
+BODY_METHODS = ("wingbeat", "lowess")
 
 
 @dataclass(frozen=True)
@@ -137,6 +140,7 @@ class TrialConfig:
     anatomy: AnatomyConfig | None = None
     center_of_mass: ComConfig | None = None
     body_window: float = 0.8
+    body_method: str = "wingbeat"
     wing_window: float = 0.4
     smooth_wing_markers: bool = False
     outlier_px: float | str | None = "auto"  # px, "auto" (scale-aware) or None (never drop)
@@ -470,9 +474,17 @@ def parse_trial(raw: dict, root: Path, src: Path, default_name: str | None = Non
 
     if top.has("smoothing"):
         sm = _Section(
-            src, "smoothing", raw["smoothing"], ("body_window", "wing_window", "wing_markers")
+            src,
+            "smoothing",
+            raw["smoothing"],
+            ("body_window", "body_method", "wing_window", "wing_markers"),
         )
         kw["body_window"] = sm.number("body_window", 0.8, positive=True)
+        method = sm.get("body_method", "wingbeat")
+        if method not in BODY_METHODS:
+            choices = ", ".join(map(repr, BODY_METHODS))
+            raise sm.err("body_method", f"must be one of {choices}, got {method!r}")
+        kw["body_method"] = method
         kw["wing_window"] = sm.number("wing_window", 0.4, positive=True)
         flag = sm.get("wing_markers", False)
         if not isinstance(flag, bool):

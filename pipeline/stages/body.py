@@ -11,7 +11,10 @@ frame (``triangulation.lab_points``), and hands arrays to ``dfpipe.pipeline.body
    when they give no estimate (every wing marker NaN, say; a warning and the summary's
    ``wingbeat_wing_markers_failed`` say why), from the body's own oscillation (its angular
    velocity);
-5. LOWESS over ``[smoothing] body_window`` wingbeats of the pose series → body.parquet.
+5. the pose series smoothed → body.parquet: by default (``[smoothing] body_method =
+   "wingbeat"``) local fits of a cubic plus wingbeat harmonics (``harmonic``), window and
+   harmonics chosen by GCV on the raw quaternion (orientation) and the raw centre of mass;
+   ``"lowess"``: the thesis's LOWESS over ``body_window`` wingbeats.
 
 Skipped when the trial has no y-frame or no ``[anatomy]``. Without ``[center_of_mass]``
 the orientation is still reported, and com_* are NaN (with a warning).
@@ -31,6 +34,7 @@ from ..body import (
     BodyKinematics,
     ComFit,
     Template,
+    WingbeatSmoothing,
     anatomy_template,
     body_kinematics,
     body_pose,
@@ -39,12 +43,24 @@ from ..body import (
 )
 from ..config import TrialConfig
 from ..errors import TrialError
+from ..harmonic import Choice, choose
 from ..runner import Context, Stage, StageResult, Table
 from ..smoothing import lowess, window_samples
 from ..wingbeat import BAND_HZ, WingbeatEstimate, estimate_wingbeat
 from .triangulation import lab_points, nan_runs
 
-__all__ = ["STAGE", "Measured", "measure", "points_array"]
+__all__ = ["HARMONICS", "STAGE", "WINDOWS_WINGBEATS", "Measured", "measure", "points_array"]
+
+#: The wingbeat smoother's candidates, chosen between by GCV (``harmonic.choose``): windows
+#: in wingbeats (at least 7 samples), harmonics of the wingbeat (as many as the frame rate
+#: resolves), windows longer than 2/3 of the record left out. Up to 32 wingbeats: at 200
+#: fps with 0.2 mm of noise (the large arena) GCV takes 16–32 on seeds 100–105, where the
+#: orientation error still falls from 16 to 24 wingbeats.
+WINDOWS_WINGBEATS = (0.8, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0)
+HARMONICS = (0, 1, 2, 3)
+# The median of χ² with 3 degrees of freedom over 3: a 3-point rigid fit leaves 3K − 6 = 3
+# residual degrees of freedom, so rms² = σ² χ²₃ / 3 per frame (K = 3 points).
+_CHI2_3_MEDIAN_OVER_3 = 2.36597 / 3.0
 
 COLUMNS = (
     "frame",
@@ -233,6 +249,68 @@ def _wingbeat(ctx: Context, m: Measured) -> tuple[float, str, WingbeatEstimate |
     return est.hz, how, est, wings_failed
 
 
+def _choices(cfg: TrialConfig, m: Measured, hz: float) -> tuple[Choice, Choice | None]:
+    """GCV's window and harmonics for the orientation (raw sign-continuous quaternion)
+    and the centre of mass (None without one). ValueError when no candidate fits."""
+    dt = 1.0 / cfg.fps
+    wins = np.maximum(np.round(np.asarray(WINDOWS_WINGBEATS) * cfg.fps / hz), 7)
+    orient = choose(continuous_quaternion(m.R_LB), dt, hz, wins, HARMONICS)
+    com = None
+    if np.isfinite(m.com).any():
+        com = choose(m.com, dt, hz, wins, HARMONICS)
+    return orient, com
+
+
+def _smooth(
+    ctx: Context, m: Measured, hz: float
+) -> tuple[BodyKinematics, int, dict[str, Any], dict[str, Any]]:
+    """The smoothed kinematics, the orientation window (samples), and what the summary
+    and the settled params record of the method."""
+    cfg = ctx.config
+    dt = 1.0 / cfg.fps
+    lowess_window = window_samples(cfg.body_window, cfg.fps, hz)
+    method = cfg.body_method
+    info: dict[str, Any] = {"body_method": method}
+    if method == "wingbeat":
+        try:
+            orient, com = _choices(cfg, m, hz)
+        except ValueError as exc:
+            ctx.warn(f"wingbeat smoothing: {exc}; the pose is smoothed by LOWESS instead")
+            method = info["body_method"] = "lowess"
+    if method == "lowess":
+        kin = body_kinematics(m.R_LB, m.com, dt, lowess_window)
+        info["body_window_samples"] = lowess_window
+        return kin, lowess_window, info, dict(info)
+    com = com or orient
+    ws = WingbeatSmoothing(hz, orient.window, orient.harmonics, com.window, com.harmonics)
+    kin = body_kinematics(m.R_LB, m.com, dt, lowess_window, wingbeat=ws)
+    settled = {
+        "body_method": "wingbeat",
+        "body_window_samples": ws.window,
+        "body_harmonics": ws.harmonics,
+        "com_window_samples": ws.com_window,
+        "com_harmonics": ws.com_harmonics,
+    }
+    info |= settled
+    info["body_window_wingbeats_chosen"] = round(ws.window * hz / cfg.fps, 3)
+    info["com_window_wingbeats_chosen"] = round(ws.com_window * hz / cfg.fps, 3)
+    # The noise GCV saw: the residual of the chosen fit. Per-component quaternion noise n
+    # is a rotation noise of 4n rad per frame (3 tangent dof of 2·δq over 4 components).
+    info["pose_noise_deg_estimated"] = round(float(np.degrees(4.0 * orient.noise)), 4)
+    if np.isfinite(m.com).any():
+        info["com_noise_estimated"] = round(float(com.noise), 6)
+    return kin, ws.window, info, settled
+
+
+def _marker_noise(m: Measured) -> float | None:
+    """σ per coordinate of the y-frame markers, from the rigid fits' residuals (the
+    median, for robustness against the odd bad frame)."""
+    r2 = m.fit_rms[np.isfinite(m.fit_rms)] ** 2
+    if r2.size == 0:
+        return None
+    return float(np.sqrt(np.median(r2) / _CHI2_3_MEDIAN_OVER_3))
+
+
 def _table(m: Measured, k: BodyKinematics) -> pd.DataFrame:
     deg = np.degrees(k.euler)
     has_pose = np.isfinite(k.euler).all(axis=1)
@@ -279,8 +357,7 @@ def compute(ctx: Context) -> StageResult:
     m = measure(ctx)
     n_missing = _pose_gap_warnings(ctx, m)
     hz, hz_source, est, hz_fallback = _wingbeat(ctx, m)
-    window = window_samples(cfg.body_window, cfg.fps, hz)
-    kin = body_kinematics(m.R_LB, m.com, 1.0 / cfg.fps, window)
+    kin, window, info, smoothing = _smooth(ctx, m, hz)
     df = _table(m, kin)
     # The smoothed pose is NaN also where a window holds too few measured poses (next to
     # gaps): the count users see is that of the table, and the difference gets a warning.
@@ -300,10 +377,11 @@ def compute(ctx: Context) -> StageResult:
         "wingbeat_hz": round(float(hz), 4),
         "wingbeat_source": hz_source,
         "body_window_wingbeats": cfg.body_window,
-        "body_window_samples": window,
+        **info,
         "anatomy_frames_used": m.template.n_frames,
         "template_rms": round(m.template.rms, 6),
         "yframe_fit_rms_median": float(np.nanmedian(m.fit_rms)) if n_missing < len(df) else None,
+        "marker_noise_estimated": _marker_noise(m),
         "com_source": (
             None if m.com_yframe is None else "hangs" if m.com_fit is not None else "com_in_yframe"
         ),
@@ -327,7 +405,7 @@ def compute(ctx: Context) -> StageResult:
     settled: dict[str, Any] = {
         "wingbeat_hz": float(hz),
         "wingbeat_source": hz_source,
-        "body_window_samples": window,
+        **smoothing,
     }
     if m.com_yframe is not None:
         settled["com_in_yframe"] = m.com_yframe.tolist()
@@ -352,6 +430,7 @@ def _params(cfg: TrialConfig) -> dict:
         "units": cfg.units,
         "wingbeat_hz": cfg.wingbeat_hz,
         "body_window": cfg.body_window,
+        "body_method": cfg.body_method,
         "yframe": list(cfg.yframe),
         "wing_markers": sorted(p for w in cfg.wings.values() for p in w.marker_names()),
         "anatomy": None
@@ -389,7 +468,7 @@ def _skip(cfg: TrialConfig) -> str | None:
 
 
 STAGE = Stage(
-    version=2,
+    version=3,
     name="body",
     outputs=("body.parquet",),
     compute=compute,

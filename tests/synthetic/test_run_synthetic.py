@@ -134,7 +134,9 @@ def test_body_with_every_default(tmp_path, seed):
     assert _rms(np.linalg.norm(d, axis=1)) <= 0.1  # measured 0.045–0.080 mm
     for col in ("omega_x", "omega_y", "omega_z"):
         e = (got[col] - ref[col]).to_numpy()[mid]
-        assert _rms(e) <= 0.15 * _rms(ref[col].to_numpy()[mid]), col  # measured ≤ 13 %
+        # Issue 13's 10 % per axis with the default wingbeat smoother (the thesis's LOWESS
+        # measured ≤ 13 % here).
+        assert _rms(e) <= 0.10 * _rms(ref[col].to_numpy()[mid]), col
 
 
 def test_two_marker_wings_at_the_preset_noise(tmp_path):
@@ -145,20 +147,33 @@ def test_two_marker_wings_at_the_preset_noise(tmp_path):
     got = pd.read_parquet(trial / "dfpipe" / "wings.parquet")
     ref = pd.read_parquet(tmp_path / "big-truth" / "wings.parquet")
     m = got.merge(ref, on=["frame", "wing", "station"], suffixes=("", "_true"))
-    # Measured over seeds 0–2: stroke 1.3–1.5°, pitch 2.65–2.81° (the per-frame floor of
-    # the inner bead's 3 mm lever is 0.1 mm·√1.36 / 3 mm = 2.2°).
-    assert _rms(m.stroke_deg - m.stroke_deg_true) <= 3.0
-    assert _rms(m.pitch_deg - m.pitch_deg_true) <= 3.0
-    # At 200 fps the 7-sample body window loses frames beside the gaps too: the manifest
-    # counts the table's NaN frames, and says how many more than the measured gaps.
-    body = pd.read_parquet(trial / "dfpipe" / "body.parquet")
-    man = json.loads((trial / "dfpipe" / "manifest.json").read_text())
-    entry = next(e for e in man["stages"] if e["name"] == "body")
-    n_nan = int(body["yaw_deg"].isna().sum())
-    assert entry["summary"]["frames_without_pose"] == n_nan
-    extra = n_nan - entry["summary"]["frames_without_measured_pose"]
+    # With the thesis's LOWESS body pose: stroke 1.3–1.5°, pitch 2.65–2.81° over seeds
+    # 0–2 (the per-frame floor of the inner bead's 3 mm lever is 0.1 mm·√1.36 / 3 mm =
+    # 2.2°). Issue 13: better than that with the default wingbeat smoother (its body pose
+    # over many wingbeats).
+    assert _rms(m.stroke_deg - m.stroke_deg_true) <= 1.25
+    assert _rms(m.pitch_deg - m.pitch_deg_true) <= 2.6
+
+    # The manifest counts the table's NaN frames. The default (wingbeat) smoother's window
+    # spans many wingbeats here, so a measured gap costs no frames beside it; the thesis's
+    # LOWESS at its 7-sample minimum loses frames next to the gaps, and says how many.
+    def nan_frames():
+        body = pd.read_parquet(trial / "dfpipe" / "body.parquet")
+        man = json.loads((trial / "dfpipe" / "manifest.json").read_text())
+        entry = next(e for e in man["stages"] if e["name"] == "body")
+        n_nan = int(body["yaw_deg"].isna().sum())
+        assert entry["summary"]["frames_without_pose"] == n_nan
+        return n_nan - entry["summary"]["frames_without_measured_pose"], man["warnings"]
+
+    extra, warnings = nan_frames()
+    assert extra == 0 and not any("more frames next to gaps" in w for w in warnings)
+    toml = trial / "trial.toml"
+    lowess = '[smoothing]\nbody_method = "lowess"\n'
+    toml.write_text(toml.read_text().replace("[smoothing]\n", lowess))
+    assert main(["run", str(trial), "--quiet", "--stages", "body"]) == 0
+    extra, warnings = nan_frames()
     assert extra > 0
-    assert any(f"pose NaN in {extra} more frames next to gaps" in w for w in man["warnings"])
+    assert any(f"pose NaN in {extra} more frames next to gaps" in w for w in warnings)
 
 
 def test_wing_marker_smoothing_option(tmp_path):

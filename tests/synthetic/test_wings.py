@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from scipy.spatial.transform import Rotation
 
 from dfpipe.pipeline.cli import main
 from dfpipe.pipeline.config import load_trial
@@ -406,11 +407,11 @@ def _body_pose_error(out, truth_dir):
 
 
 def test_dfpipe_run_noise_free(tmp_path_factory):
-    """Through `dfpipe run` the wings see the body stage's pose, which is smoothed (LOWESS
-    over 0.8 wingbeat): its 2° wingbeat oscillation of body pitch comes out a little
-    damped even without noise (~0.2°). The wing results inherit that error, and the
-    bounds here are derived from it, not from rounding (with the true pose the same
-    chain is exact to 1e-6, tests above)."""
+    """Through `dfpipe run` the wings see the body stage's pose, which is smoothed (the
+    default wingbeat smoother; with the thesis's LOWESS over 0.8 wingbeat the body's 2°
+    wingbeat oscillation of pitch comes out damped by ~0.2° even without noise). The wing
+    results inherit that error, and the bounds here are derived from it, not from rounding
+    (with the true pose the same chain is exact to 1e-6, tests above)."""
     _, truth, out = _dfpipe(
         tmp_path_factory, "e2e_clean", seed=4, n_frames=400, noise_px=0.0, deviation_deg=0.0
     )
@@ -464,19 +465,33 @@ def test_dfpipe_run_two_marker_layout(tmp_path_factory):
     )
     m = _merged(out["wings"], truth)
     assert set(m.station) == {"span"}
-    # Stroke within 3° RMS (issue), the four wings pooled; measured 2.3–2.7° over seeds.
+    # Issue 13's large-arena bounds at 0.2 mm (seed 5 held out; the smoother's settings were
+    # tuned on seeds 100–105). Body orientation ≤ 1.5° geodesic RMS: the wingbeat smoother
+    # spans 24–32 wingbeats here (LOWESS's 7 samples: 2.3°; measured 0.7–1.5° on seeds 0–5).
+    ref = pd.read_parquet(truth / "body.parquet")
+    q = ["qw", "qx", "qy", "qz"]
+    ok = out["body"][q].notna().all(axis=1).to_numpy()
+    r = Rotation.from_quat(out["body"].loc[ok, q].to_numpy(), scalar_first=True)
+    r_true = Rotation.from_quat(ref.loc[ok, q].to_numpy(), scalar_first=True)
+    assert np.degrees(_rms((r * r_true.inv()).magnitude())) <= 1.5
+    # Hinges ≤ 0.6 mm (LOWESS body pose: 0.32–0.82 mm; now 0.10–0.47 mm on seeds 0–5).
+    h = out["hinges"].set_index("wing")
+    hr = pd.read_parquet(truth / "hinges.parquet").set_index("wing")
+    err = np.linalg.norm(h[["x", "y", "z"]] - hr.loc[h.index, ["x", "y", "z"]], axis=1)
+    assert err.max() <= 0.6, err
+    # Stroke within 3° RMS (issue), the four wings pooled; measured 1.25–1.95° on seeds 0–5
+    # (2.0–3.2° with the LOWESS body pose).
     assert _rms(m.stroke_deg - m.stroke_deg_true) <= 3.0
-    # Pitch: the per-frame floor of test_two_marker_layout (4.5°), and now the body pose
-    # too: at 200 fps the body window (≥ 7 samples, 1.2 wingbeats) smooths the body's 2°
-    # wingbeat oscillation away, and what is left of it follows the stroke phase. The
-    # half-stroke means are within 3.3° over four seeds (2.1° with the true pose) and the
-    # per-frame RMS 5.0–5.3° (4.3–4.9° with the true pose).
+    # Pitch: the per-frame floor of test_two_marker_layout (σ·√(1 + 0.6²)/3 mm = 4.45°),
+    # and the body pose, whose error follows the stroke phase. Issue 13: ≤ 1.2 × the floor
+    # (measured 4.49–4.72° pooled on seeds 0–5, LOWESS body pose 4.8–5.6°); the
+    # half-stroke means within 3.3° over four seeds (2.1° with the true pose).
     floor = np.degrees(0.2 * np.sqrt(1 + 0.6**2) / 3.0)
     for name in WINGS:
         down = synth.wings[name].rates[:, 0] < 0
         e = (m.pitch_deg - m.pitch_deg_true)[m.wing == name].to_numpy()
         assert abs(np.nanmean(e[down])) <= 4.0 and abs(np.nanmean(e[~down])) <= 4.0, name
-        assert _rms(e) <= 1.25 * floor, name
+        assert _rms(e) <= 1.2 * floor, name
 
 
 def test_without_a_centre_of_mass_the_wings_say_why_they_are_nan(tmp_path):

@@ -339,3 +339,13 @@ def test_outlier_px_refuses_other_values(tmp_path, value):
     write_dlt_trial(tmp_path, extra_toml=f"[triangulation]\noutlier_px = {value}\n")
     with pytest.raises(TrialError, match=r"\[triangulation\] outlier_px: must be"):
         load_trial(tmp_path)
+
+
+def test_body_method_default_and_choices(tmp_path):
+    write_dlt_trial(tmp_path, extra_toml="[markers]\nyframe = [1, 2, 3]\n")
+    assert load_trial(tmp_path).body_method == "wingbeat"  # issue 13: dfpipe's default
+    _edit(tmp_path, "[markers]", '[smoothing]\nbody_method = "lowess"\n[markers]')
+    assert load_trial(tmp_path).body_method == "lowess"  # the thesis's method
+    _edit(tmp_path, '"lowess"', '"spline"')
+    with pytest.raises(TrialError, match=r"\[smoothing\] body_method: must be one of 'wingbeat'"):
+        load_trial(tmp_path)
