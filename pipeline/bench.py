@@ -33,7 +33,9 @@ import pandas as pd
 from scipy.integrate import solve_ivp
 
 from . import angular, so3
+from .body import gated_omega
 from .euler import omega_from_euler, zyx_to_matrix
+from .harmonic import HARMONICS, WINDOWS_WINGBEATS, choose_each, harmonic_smooth
 from .io import write_table
 from .smoothing import lowess
 
@@ -54,6 +56,7 @@ __all__ = [
     "run_tables",
     "true_mode_summary",
     "tune",
+    "wingbeat_omega",
 ]
 
 AXES = ("X", "Y", "Z")
@@ -65,6 +68,7 @@ DFPIPE_METHODS = (
     "quaternion_spline",
     "dual_spline",
     "gated_spline",
+    "wingbeat",
 )
 METHOD_NOTES = {
     "euler": "Euler rates, eq. 4.13 (LOWESS)",
@@ -78,6 +82,7 @@ METHOD_NOTES = {
     "quaternion_spline": "quintic smoothing spline (GCV) on quaternions",
     "dual_spline": "dfpipe run's agreement rule on the two splines",
     "gated_spline": "Euler spline where |cos θ| > 0.9 nearby, else quaternion spline",
+    "wingbeat": "dfpipe run's default body smoother: cubic + harmonics of f, GCV per repeat",
 }
 
 # Published cells, percent: PUBLISHED[table][motion] is (3 axes X, Y, Z) × (5 methods in
@@ -312,11 +317,37 @@ def thesis_estimators(r: np.ndarray, body: np.ndarray, dt: float, window: int, *
     return {k: v.reshape(F, N, 3) for k, v in out.items()}
 
 
-def dfpipe_estimators(r: np.ndarray, body: np.ndarray, dt: float, tuned: Mapping) -> dict:
+def wingbeat_omega(R: np.ndarray, dt: float, hz: float) -> np.ndarray:
+    """ω (F, N, 3) by ``dfpipe run``'s default body smoother, each repeat on its own.
+
+    R : (F, N, 3, 3); hz : the motion's frequency (the wingbeat's part). Per repeat, GCV
+    picks the window and harmonics on the quaternion (``harmonic.choose_each``, the body
+    stage's candidates); the quaternion and the Euler angles are smoothed at that choice,
+    and ω follows ``body.gated_omega``.
+    """
+    q = angular.continuous_quaternion(R)
+    angles, _ = angular.continuous_euler(R)
+    wins = np.maximum(np.round(np.asarray(WINDOWS_WINGBEATS) / (hz * dt)), 7)
+    win, harm = choose_each(q, dt, hz, wins, HARMONICS)
+    out = np.full(q.shape[:2] + (3,), np.nan)
+    for n, H in sorted(set(zip(win.tolist(), harm.tolist(), strict=True))):
+        idx = np.flatnonzero((win == n) & (harm == H))
+        sq = harmonic_smooth(q[:, idx], dt, n, hz, H)
+        se = harmonic_smooth(angles[:, idx], dt, n, hz, H)
+        w_q = angular.omega_quaternion(_flat(sq.value, 1), _flat(sq.d1, 1))
+        w_e = angular.omega_euler(_flat(se.value, 1), _flat(se.d1, 1))
+        shape = (q.shape[0], len(idx), 3)
+        out[:, idx] = gated_omega(w_e.reshape(shape), w_q.reshape(shape), se.value[..., 1], n)[0]
+    return out
+
+
+def dfpipe_estimators(
+    r: np.ndarray, body: np.ndarray, dt: float, tuned: Mapping, hz: float = 30.0
+) -> dict:
     """dfpipe's estimators, ω (F, N, 3) each, from tracks r (F, N, 4, 3).
 
     The pose is the least-squares (Kabsch) fit of all four markers. ``tuned``: one row of
-    ``TUNED``.
+    ``TUNED``; hz: the motions' frequency (for ``wingbeat``).
     """
     F, N = r.shape[:2]
     R = so3.procrustes(body, r)
@@ -337,6 +368,7 @@ def dfpipe_estimators(r: np.ndarray, body: np.ndarray, dt: float, tuned: Mapping
     out["euler_spline"], out["quaternion_spline"] = w_es, w_qs
     out["dual_spline"] = angular.choose_omega(_flat(w_es, 1), _flat(w_qs, 1))[0].reshape(F, N, 3)
     out["gated_spline"] = so3.gate_by_pitch(w_es, w_qs, angles[..., 1], cos_min=tuned["cos_min"])[0]
+    out["wingbeat"] = wingbeat_omega(R, dt, hz)
     return out
 
 
@@ -403,7 +435,7 @@ def _table_rows(table: str, pct: float, table_index: int, motions, cfg: BenchCon
             rows += _rows(table, "thesis", mo.number, k, err_thesis, pct, cfg.window, pub)
             rows += _rows(table, "true", mo.number, k, axis_errors(five[k], mo.omega), pct,
                           cfg.window)  # fmt: skip
-        own = dfpipe_estimators(r, body, cfg.dt, tuned)
+        own = dfpipe_estimators(r, body, cfg.dt, tuned, cfg.f_hz)
         for k in DFPIPE_METHODS:
             rows += _rows(table, "true", mo.number, k, axis_errors(own[k], mo.omega), pct,
                           windows.get(k))  # fmt: skip

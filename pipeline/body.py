@@ -52,6 +52,7 @@ __all__ = [
     "com_from_hangs",
     "continuous_euler_guided",
     "fit_rigid",
+    "gated_omega",
     "intersect_lines",
     "to_yframe",
     "yframe_axes",
@@ -354,6 +355,33 @@ def continuous_euler_guided(
     return pick, use_mir & np.isfinite(pick).all(axis=1)
 
 
+def gated_omega(
+    omega_e: np.ndarray,
+    omega_q: np.ndarray,
+    pitch: np.ndarray,
+    window: int,
+    *,
+    abs_tol: float = angular.OMEGA_AGREE_ABS,
+    rel_tol: float = angular.OMEGA_AGREE_REL,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The wingbeat smoother's ω rule: ``angular.choose_omega``'s dual rule, and the
+    quaternion's wherever |cos pitch| < GIMBAL_COS_MIN within ±window/8 samples.
+
+    omega_e, omega_q : (F, ..., 3) rad/s; pitch : (F, ...) rad (NaN: no pose); window :
+    the smoothing window, samples. Returns ω (F, ..., 3) and use_quaternion (F, ...).
+    """
+    shape = omega_e.shape
+    flat_e, flat_q = omega_e.reshape(-1, 3), omega_q.reshape(-1, 3)
+    _, use_q = angular.choose_omega(flat_e, flat_q, abs_tol=abs_tol, rel_tol=rel_tol)
+    use_q = use_q.reshape(shape[:-1])
+    pitch = np.where(np.isfinite(pitch), pitch, 0.0)
+    _, near_pole = gate_by_pitch(
+        omega_e, omega_q, pitch, cos_min=GIMBAL_COS_MIN, halfwidth=max(int(window) // 8, 1)
+    )
+    use_q = (use_q | near_pole) & np.isfinite(omega_q).all(axis=-1)
+    return np.where(use_q[..., None], omega_q, omega_e), use_q
+
+
 @dataclass(frozen=True)
 class WingbeatSmoothing:
     """The wingbeat-aware smoother's settings (``harmonic.harmonic_smooth``).
@@ -471,16 +499,12 @@ def body_kinematics(
     a_e = alpha_from_euler(e.value, e.d1, e.d2)
     w_q = omega_quaternion(q.value, q.d1)
     a_q = alpha_quaternion(q.value, q.d1, q.d2)
-    omega, use_q = angular.choose_omega(w_e, w_q, abs_tol=abs_tol, rel_tol=rel_tol)
-    if wingbeat is not None:
-        # Near gimbal lock the quaternion's ω, whatever the agreement test says.
-        with np.errstate(invalid="ignore"):
-            pitch = np.where(np.isfinite(e.value[:, 1]), e.value[:, 1], 0.0)
-        _, near_pole = gate_by_pitch(
-            w_e, w_q, pitch, cos_min=GIMBAL_COS_MIN, halfwidth=max(n_orient // 8, 1)
+    if wingbeat is None:
+        omega, use_q = angular.choose_omega(w_e, w_q, abs_tol=abs_tol, rel_tol=rel_tol)
+    else:
+        omega, use_q = gated_omega(
+            w_e, w_q, e.value[:, 1], n_orient, abs_tol=abs_tol, rel_tol=rel_tol
         )
-        use_q = (use_q | near_pole) & np.isfinite(w_q).all(axis=1)
-        omega = np.where(use_q[:, None], w_q, w_e)
     alpha = np.where(use_q[:, None], a_q, a_e)
     with np.errstate(invalid="ignore"):
         mirrored = np.cos(e.value[:, 1]) < 0

@@ -35,12 +35,30 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.fft
 
 from .smoothing import Smoothed, _correlate, _tricube
 
-__all__ = ["Choice", "choose", "harmonic_smooth", "max_harmonics", "n_params"]
+__all__ = [
+    "HARMONICS",
+    "WINDOWS_WINGBEATS",
+    "Choice",
+    "choose",
+    "choose_each",
+    "harmonic_smooth",
+    "max_harmonics",
+    "n_params",
+]
 
 _DEG = 3
+
+#: The body stage's candidates, chosen between by GCV (``harmonic.choose``): windows
+#: in wingbeats (at least 7 samples), harmonics of the wingbeat (as many as the frame rate
+#: resolves), windows longer than 2/3 of the record left out. Up to 32 wingbeats: at 200
+#: fps with 0.2 mm of noise (the large arena) GCV takes 16–32 on seeds 100–105, where the
+#: orientation error still falls from 16 to 24 wingbeats.
+WINDOWS_WINGBEATS = (0.8, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0)
+HARMONICS = (0, 1, 2, 3)
 #: Harmonics stay below this fraction of the sampling rate (m f < 0.45 fps): above it a
 #: harmonic is sampled too coarsely to tell it from its alias or from the trend.
 _NYQUIST_SHARE = 0.45
@@ -265,6 +283,47 @@ def _filled(flat: np.ndarray) -> np.ndarray:
     return out
 
 
+def _scores(
+    flat: np.ndarray, dt: float, hz: float, windows: np.ndarray, harmonics: tuple[int, ...]
+) -> tuple[list[tuple[int, int, float]], np.ndarray]:
+    """The candidates (window, H, L_ii) and each one's mean residual² per column (C, K)
+    over the scored samples (see ``choose``); NaN for a column without one."""
+    F = flat.shape[0]
+    valid = np.isfinite(flat)
+    cps = float(hz) * dt
+    top = max_harmonics(1.0 / dt, hz)
+    cands = [
+        (n, H, _interior(n, H, cps)[4])
+        for H in harmonics
+        if H <= top
+        for n in sorted({int(w) | 1 for w in windows})
+        if n_params(H) + 2 <= n <= 2 * F // 3
+    ]
+    if not cands or not valid.any():
+        raise ValueError("no candidate window fits the series (too short, or no data)")
+    half = (max(n for n, _, _ in cands) - 1) // 2
+    keep = valid.copy()
+    keep[:half] = keep[F - half :] = False
+    if not keep.any():
+        raise ValueError("no candidate window fits the series (too short, or no data)")
+    filled = _filled(flat)
+    filled = np.where(np.isfinite(filled), filled, 0.0)  # columns without any data
+    counts = keep.sum(axis=0)
+    rss = np.empty((len(cands), flat.shape[1]))
+    y0 = np.where(keep, flat, 0.0)
+    # One transform of the data for every candidate's value kernel (correlation by FFT).
+    nfft = scipy.fft.next_fast_len(F + 2 * half, real=True)
+    Y = scipy.fft.rfft(filled, nfft, axis=0)
+    for j, (n, H, _) in enumerate(cands):
+        kern = _interior(n, H, cps)[3][0]
+        hk = (n - 1) // 2
+        fit = scipy.fft.irfft(Y * scipy.fft.rfft(kern[::-1], nfft)[:, None], nfft, axis=0)
+        r = np.where(keep, y0 - fit[hk : hk + F], 0.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            rss[j] = np.einsum("fk,fk->k", r, r) / counts
+    return cands, rss
+
+
 def choose(
     y: np.ndarray,
     dt: float,
@@ -283,32 +342,30 @@ def choose(
     are left out. ValueError when none is left or no sample is scored.
     """
     y = np.asarray(y, dtype=float)
-    F = y.shape[0]
-    flat = y.reshape(F, -1)
-    valid = np.isfinite(flat)
-    cps = float(hz) * dt
-    top = max_harmonics(1.0 / dt, hz)
-    cands = [
-        (n, H)
-        for H in harmonics
-        if H <= top
-        for n in sorted({int(w) | 1 for w in windows})
-        if n_params(H) + 2 <= n <= 2 * F // 3
+    flat = y.reshape(y.shape[0], -1)
+    cands, rss = _scores(flat, dt, hz, windows, harmonics)
+    keep = np.isfinite(rss[0])
+    scores = [
+        (n, H, float(np.mean(r[keep])) / (1.0 - lii) ** 2, np.sqrt(np.mean(r[keep])) / (1.0 - lii))
+        for (n, H, lii), r in zip(cands, rss, strict=True)
     ]
-    if not cands or not valid.any():
-        raise ValueError("no candidate window fits the series (too short, or no data)")
-    half = (max(n for n, _ in cands) - 1) // 2
-    keep = valid.copy()
-    keep[:half] = keep[F - half :] = False
-    if not keep.any():
-        raise ValueError("no candidate window fits the series (too short, or no data)")
-    filled = _filled(flat)
-    filled = np.where(np.isfinite(filled), filled, 0.0)  # columns without any data
-    scores = []
-    for n, H in cands:
-        _, _, _, L, lii = _interior(n, H, cps)
-        fit = _correlate(filled, L[:1])[0]
-        rss = float(np.mean((flat - fit)[keep] ** 2))
-        scores.append((n, H, rss / (1.0 - lii) ** 2, np.sqrt(rss) / (1.0 - lii)))
     n, H, gcv, noise = min(scores, key=lambda s: s[2])
     return Choice(n, H, gcv, float(noise), tuple((a, b, c) for a, b, c, _ in scores))
+
+
+def choose_each(
+    y: np.ndarray,
+    dt: float,
+    hz: float,
+    windows: np.ndarray,
+    harmonics: tuple[int, ...],
+) -> tuple[np.ndarray, np.ndarray]:
+    """``choose`` for each of N independent records at once: y (F, N, ...) → window (N,)
+    and harmonics (N,), each record's series (its trailing axes) sharing one choice."""
+    y = np.asarray(y, dtype=float)
+    F, N = y.shape[:2]
+    cands, rss = _scores(y.reshape(F, -1), dt, hz, windows, harmonics)
+    per = np.nanmean(rss.reshape(len(cands), N, -1), axis=2)  # (C, N)
+    gcv = per / (1.0 - np.array([c[2] for c in cands]))[:, None] ** 2
+    best = np.argmin(np.where(np.isfinite(gcv), gcv, np.inf), axis=0)
+    return np.array([cands[b][0] for b in best]), np.array([cands[b][1] for b in best])

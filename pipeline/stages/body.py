@@ -43,21 +43,14 @@ from ..body import (
 )
 from ..config import TrialConfig
 from ..errors import TrialError
-from ..harmonic import Choice, choose
+from ..harmonic import HARMONICS, WINDOWS_WINGBEATS, Choice, choose
 from ..runner import Context, Stage, StageResult, Table
 from ..smoothing import lowess, window_samples
 from ..wingbeat import BAND_HZ, WingbeatEstimate, estimate_wingbeat
 from .triangulation import lab_points, nan_runs
 
-__all__ = ["HARMONICS", "STAGE", "WINDOWS_WINGBEATS", "Measured", "measure", "points_array"]
+__all__ = ["STAGE", "Measured", "measure", "points_array"]
 
-#: The wingbeat smoother's candidates, chosen between by GCV (``harmonic.choose``): windows
-#: in wingbeats (at least 7 samples), harmonics of the wingbeat (as many as the frame rate
-#: resolves), windows longer than 2/3 of the record left out. Up to 32 wingbeats: at 200
-#: fps with 0.2 mm of noise (the large arena) GCV takes 16–32 on seeds 100–105, where the
-#: orientation error still falls from 16 to 24 wingbeats.
-WINDOWS_WINGBEATS = (0.8, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0, 32.0)
-HARMONICS = (0, 1, 2, 3)
 # The median of χ² with 3 degrees of freedom over 3: a 3-point rigid fit leaves 3K − 6 = 3
 # residual degrees of freedom, so rms² = σ² χ²₃ / 3 per frame (K = 3 points).
 _CHI2_3_MEDIAN_OVER_3 = 2.36597 / 3.0

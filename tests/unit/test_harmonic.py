@@ -9,7 +9,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dfpipe.pipeline.harmonic import choose, harmonic_smooth, max_harmonics, n_params
+from dfpipe.pipeline.harmonic import (
+    choose,
+    choose_each,
+    harmonic_smooth,
+    max_harmonics,
+    n_params,
+)
 from dfpipe.pipeline.smoothing import _tricube, lowess
 
 FPS, HZ = 1000.0, 35.0
@@ -119,3 +125,18 @@ def test_undetermined_windows_are_nan():
     y[::9] = 1.0  # 7 valid samples per 61-sample window: below min_points
     sm = harmonic_smooth(y, DT, 61, HZ, 1)
     assert np.isnan(sm.value).all()
+
+
+def test_choose_each_is_choose_per_record():
+    rng = np.random.default_rng(4)
+    t = np.arange(600) * DT
+    y = _signal(t)[0] + 0.3 * np.sin(2 * np.pi * 5 * t) * np.cos(2 * np.pi * HZ * t)
+    recs = np.stack([y + rng.normal(0, s, t.size) for s in (1e-3, 0.03, 0.3)], axis=1)
+    recs = np.stack([recs, 2 * recs], axis=2)  # (F, 3 records, 2 series)
+    recs[100:110, 1] = np.nan
+    windows = np.round(np.array([0.5, 1, 2, 3, 6]) * FPS / HZ)
+    win, H = choose_each(recs, DT, HZ, windows, (0, 1, 2))
+    for n in range(3):
+        one = choose(recs[:, n], DT, HZ, windows, (0, 1, 2))
+        assert (win[n], H[n]) == (one.window, one.harmonics)
+    assert win[2] > win[0]  # more noise, a longer window
