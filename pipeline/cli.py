@@ -7,19 +7,24 @@
     dfpipe synth OUT [--preset small-arena|large-arena] [--seed N] [...]
     dfpipe bench angular-velocity [--repeats 500] [--seed N] [--out DIR]
 
-Exit codes: 0 success, 2 bad input (the message names the file and key), 1 other errors.
+Exit codes: 0 success, 2 bad input (the message names the file and key), 1 other errors
+(the output folder in use, a full disk, no permission, a bug), 130 interrupted. Every
+expected failure is one line on stderr; ``--debug`` (anywhere on the line) or
+``DFPIPE_DEBUG=1`` adds the traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import errno
 import os
 import sys
+import traceback
 from collections.abc import Sequence
 from pathlib import Path
 
 from . import __version__
-from .errors import MissingExtra, TrialError
+from .errors import FolderBusy, MissingExtra, TrialError, printable
 
 __all__ = ["main"]
 
@@ -34,13 +39,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
     if args.stages is not None and not stages:
         raise TrialError(None, "--stages", "no stage named")
     out = Path(args.out) if args.out else None
-    if out is not None and out.exists() and not out.is_dir():
-        raise TrialError(out, "--out", "exists and is not a folder")
     kw = {"log": lambda msg: None} if args.quiet else {}
     manifest = run_trial(cfg, REGISTRY, out, force=args.force, stages=stages, **kw)
     out_dir = out or cfg.root / "dfpipe"
     ran = [f"{e['name']} ({e['status']})" for e in manifest["stages"]]
-    print(f"{cfg.name}: {', '.join(ran)} → {out_dir}")
+    print(printable(f"{cfg.name}: {', '.join(ran)} → {out_dir}"))
     for e in manifest["stages"]:
         summ = e.get("summary") or {}
         if e["name"] == "calibration" and "reproj_rms_px" in summ:
@@ -89,9 +92,9 @@ def _cmd_validate(args: argparse.Namespace) -> int:
 
     cfg = load_trial(args.trial)
     notes = validate_trial(cfg)
-    print(f"{cfg.name}: trial folder is valid")
+    print(printable(f"{cfg.name}: trial folder is valid"))
     for n in notes:
-        print(f"  {n}")
+        print(printable(f"  {n}"))
     return 0
 
 
@@ -174,6 +177,11 @@ def build_parser() -> argparse.ArgumentParser:
         description="Dragonfly flight kinematics from multi-camera marker tracks.",
     )
     p.add_argument("--version", action="version", version=f"dfpipe {__version__}")
+    p.add_argument(
+        "--debug",
+        action="store_true",
+        help="print the traceback of an error too (also DFPIPE_DEBUG=1; any position)",
+    )
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     r = sub.add_parser(
@@ -278,26 +286,73 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _debug_flag(argv: list[str]) -> tuple[list[str], bool]:
+    """``--debug`` anywhere before a ``--`` (so every subcommand takes it), or DFPIPE_DEBUG."""
+    end = argv.index("--") if "--" in argv else len(argv)
+    debug = os.environ.get("DFPIPE_DEBUG", "") not in ("", "0")
+    if "--debug" in argv[:end]:
+        argv = [a for i, a in enumerate(argv) if i >= end or a != "--debug"]
+        debug = True
+    return argv, debug
+
+
+def _fail(message: str, code: int, debug: bool) -> int:
+    """One line on stderr (terminal-safe), the traceback first with --debug → exit code."""
+    if debug:
+        traceback.print_exc()
+    print(printable(f"dfpipe: {message}"), file=sys.stderr)
+    return code
+
+
+def _os_error(exc: OSError) -> str:
+    """An OSError in words: what failed, on which file, and what to do for common ones."""
+    where = " → ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None)
+    what = exc.strerror or str(exc)
+    hint = {
+        errno.ENOSPC: "; free some space (the output folder keeps its last complete run)",
+        errno.EDQUOT: "; free some space (the output folder keeps its last complete run)",
+        errno.EACCES: "; check the folder's permissions",
+        errno.EROFS: "; write the outputs elsewhere with --out",
+    }.get(exc.errno, "")
+    return f"error: {where + ': ' if where else ''}{what}{hint}"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the console script; returns the exit code."""
+    """Entry point of the console script; returns the exit code.
+
+    Exit codes: 0 done, 2 bad input (``TrialError``), 1 anything else (folder in use, I/O
+    errors such as a full disk, out of memory, a bug), 130 interrupted (Ctrl-C).
+    """
+    argv, debug = _debug_flag(list(sys.argv[1:] if argv is None else argv))
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except TrialError as exc:
-        print(f"dfpipe: error: {exc}", file=sys.stderr)
-        return 2
+        return _fail(f"error: {exc}", 2, debug)
     except MissingExtra as exc:
         # An optional extra that is not installed (e.g. matplotlib for `report`): one line
         # saying what to install, not a traceback.
-        print(f"dfpipe: error: {exc}", file=sys.stderr)
-        return 1
+        return _fail(f"error: {exc}", 1, debug)
+    except FolderBusy as exc:
+        return _fail(f"error: {exc}", 1, debug)
     except KeyboardInterrupt:
-        print("dfpipe: interrupted (outputs written so far are complete)", file=sys.stderr)
-        return 130
+        return _fail("interrupted (the output folder keeps its last complete run)", 130, debug)
     except BrokenPipeError:
         # The reader of our output went away (e.g. `| head`): stop quietly, as Unix tools do.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
+    except OSError as exc:
+        return _fail(_os_error(exc), 1, debug)
+    except MemoryError:
+        return _fail("error: out of memory (the output folder keeps its last complete run)", 1,
+                     debug)  # fmt: skip
+    except Exception as exc:  # a bug: say so in one line; --debug shows where
+        return _fail(
+            f"internal error (a bug; please report it with the output of --debug): "
+            f"{type(exc).__name__}: {exc}",
+            1,
+            debug,
+        )
 
 
 if __name__ == "__main__":

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import TrialError
+from .fsguard import read_input
 
 __all__ = [
     "ORIGINS",
@@ -285,12 +286,18 @@ class _Section:
         v = self.string(key, required=required)
         if v is None:
             return None
+        if not v.strip():
+            raise self.err(key, "must name a file of the trial folder, got an empty string")
+        if "\0" in v:
+            raise self.err(key, f"path {v!r} contains a NUL byte")
         p = Path(v)
         if p.is_absolute():
             raise self.err(key, f"must be relative to the trial folder, got {v!r}")
         full = (root / p).resolve()
         if not full.is_relative_to(root):
             raise self.err(key, f"path {v!r} leaves the trial folder")
+        if full.is_dir():
+            raise self.err(key, f"path {v!r} is a folder, expected a file")
         return full
 
 
@@ -316,6 +323,8 @@ def load_trial(folder: str | Path) -> TrialConfig:
     ``[trial] name`` the trial is named after the folder as given, not after the target of
     a symlink to it (``roll-07 -> s_real`` is "roll-07").
     """
+    if "\0" in os.fspath(folder):
+        raise TrialError(None, "trial folder", f"path {os.fspath(folder)!r} contains a NUL byte")
     given = Path(folder)
     if given.name == "trial.toml" and not given.is_dir():
         given = given.parent
@@ -327,12 +336,9 @@ def load_trial(folder: str | Path) -> TrialConfig:
         if root.is_file():
             raise TrialError(root, None, "not a trial folder: give the folder or its trial.toml")
         raise TrialError(root, None, "trial folder not found")
-    try:
-        data = src.read_bytes()
-    except FileNotFoundError as exc:
-        raise TrialError(src, None, "file not found: a trial folder needs a trial.toml") from exc
-    except OSError as exc:
-        raise TrialError(src, None, f"cannot read: {exc}") from exc
+    if not src.exists():
+        raise TrialError(src, None, "file not found: a trial folder needs a trial.toml")
+    data = read_input(src)  # a regular file of sane size: a FIFO is refused unopened
     try:
         raw = tomllib.loads(_utf8(src, data))
     except tomllib.TOMLDecodeError as exc:

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import unicodedata
 from pathlib import Path
 
-__all__ = ["MissingExtra", "TrialError"]
+__all__ = ["FolderBusy", "MissingExtra", "TrialError", "printable"]
 
 
 class TrialError(Exception):
@@ -28,3 +29,18 @@ class TrialError(Exception):
 class MissingExtra(RuntimeError):
     """An optional dependency (a ``dfpipe[extra]``) is needed and not installed; the message
     says what to install. The CLI prints it and exits with 1."""
+
+
+class FolderBusy(Exception):
+    """The output folder is locked by another dfpipe run (``str()`` names the holder)."""
+
+
+def printable(text: object) -> str:
+    """``text`` safe for a terminal: control and format characters (escape sequences, bidi
+    overrides, NUL) are shown as ``\\x1b``-style escapes; newlines and tabs stay."""
+    return "".join(
+        ch
+        if ch in "\n\t" or unicodedata.category(ch) not in ("Cc", "Cf", "Co", "Cs")
+        else ascii(ch)[1:-1]
+        for ch in str(text)
+    )

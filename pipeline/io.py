@@ -9,10 +9,14 @@ name and renamed, so an interrupted run never leaves a half-written file.
 
 from __future__ import annotations
 
+import errno
 import hashlib
+import io
 import json
 import math
 import os
+import signal
+import stat
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -24,12 +28,16 @@ import pyarrow.parquet as pq
 
 from . import __version__
 from .errors import TrialError
+from .fsguard import regular_size
 
 __all__ = [
+    "MAX_TABLE_BYTES",
     "atomic_write",
+    "fault_point",
     "file_sha256",
     "read_metadata",
     "read_table",
+    "read_verified",
     "write_json",
     "write_table",
 ]
@@ -43,6 +51,31 @@ def _file_mode() -> int:
 
 
 FILE_MODE = _file_mode()
+
+MAX_TABLE_BYTES = 16 << 30
+"""Largest output table dfpipe reads back (16 GiB, far beyond any trial): a reused output
+that is larger, or not a regular file (a symlink to /dev/zero, a FIFO), is not trusted."""
+
+_FAULT_COUNT = 0
+
+
+def fault_point(what: str) -> None:
+    """A numbered moment of a run at which the fault-injection tests strike.
+
+    Every file write, rename and removal of the output folder passes here. With the
+    environment variable ``DFPIPE_FAULT_AT=n``, the n-th call (from 1, per process) kills
+    the process with SIGKILL (``DFPIPE_FAULT=kill``, the default) or raises
+    ``OSError(ENOSPC)`` (``DFPIPE_FAULT=enospc``): a kill -9 or a full disk at exactly that
+    moment. Unset (normal use) it only counts.
+    """
+    global _FAULT_COUNT
+    _FAULT_COUNT += 1
+    at = os.environ.get("DFPIPE_FAULT_AT")
+    if not at or int(at) != _FAULT_COUNT:
+        return
+    if os.environ.get("DFPIPE_FAULT", "kill") == "enospc":
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), what)
+    os.kill(os.getpid(), signal.SIGKILL)
 
 
 class atomic_write:
@@ -58,12 +91,18 @@ class atomic_write:
         )
         os.close(fd)
         self.tmp = Path(tmp)
+        fault_point(f"write {self.path}")
         return self.tmp
 
     def __exit__(self, exc_type, exc, tb) -> None:
         if exc_type is None:
-            os.chmod(self.tmp, FILE_MODE)  # mkstemp makes 0600; outputs are for sharing
-            os.replace(self.tmp, self.path)
+            try:
+                os.chmod(self.tmp, FILE_MODE)  # mkstemp makes 0600; outputs are for sharing
+                fault_point(f"rename {self.path}")
+                os.replace(self.tmp, self.path)
+            except BaseException:
+                self.tmp.unlink(missing_ok=True)
+                raise
         else:
             self.tmp.unlink(missing_ok=True)
 
@@ -92,8 +131,10 @@ def write_table(
     stage: str,
     params: Mapping[str, Any] | None = None,
     extra: Mapping[str, Any] | None = None,
-) -> None:
-    """Write ``df`` as Parquet with units and parameters in the schema metadata."""
+) -> str:
+    """Write ``df`` as Parquet with units and parameters in the schema metadata → the
+    sha256 of the bytes written (hashed in memory, not re-read from disk, where another
+    process could have replaced the file in between)."""
     table = pa.Table.from_pandas(df, preserve_index=False)
     fields = [
         f.with_metadata({"unit": units[f.name]}) if f.name in units else f for f in table.schema
@@ -109,8 +150,35 @@ def write_table(
         fields, metadata={**(table.schema.metadata or {}), b"dfpipe": json.dumps(meta).encode()}
     )
     table = table.cast(schema)
+    sink = pa.BufferOutputStream()
+    pq.write_table(table, sink)
+    data = sink.getvalue().to_pybytes()
     with atomic_write(path) as tmp:
-        pq.write_table(table, tmp)
+        tmp.write_bytes(data)
+    return hashlib.sha256(data).hexdigest()
+
+
+def read_verified(path: str | Path, sha256: str) -> pd.DataFrame:
+    """A table dfpipe wrote, parsed from the very bytes whose hash is checked against
+    ``sha256`` (the manifest's): a file replaced since it was recorded is an error, never
+    silently another run's table. Symlinks and special files are refused unopened."""
+    path = Path(path)
+    size = regular_size(path)
+    if size is None or size > MAX_TABLE_BYTES:
+        raise TrialError(path, None, "not a regular file dfpipe wrote: run the stage again")
+    fd = os.open(path, os.O_RDONLY | os.O_NOFOLLOW | os.O_NONBLOCK)
+    with os.fdopen(fd, "rb") as fh:
+        if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+            raise TrialError(path, None, "not a regular file dfpipe wrote: run the stage again")
+        data = fh.read()
+    if hashlib.sha256(data).hexdigest() != sha256:
+        raise TrialError(
+            path, None, "changed since the manifest recorded it (another program?): run again"
+        )
+    try:
+        return pd.read_parquet(io.BytesIO(data))
+    except (OSError, pa.ArrowException) as exc:
+        raise TrialError(path, None, f"not a readable Parquet file: {exc}") from exc
 
 
 def read_table(path: str | Path) -> pd.DataFrame:
@@ -136,6 +204,11 @@ def write_json(path: str | Path, obj: Any) -> None:
 
 
 def file_sha256(path: str | Path) -> str:
+    """sha256 of a regular file; a FIFO or device is refused unopened (it would block or
+    never end)."""
+    st = os.stat(path)
+    if not stat.S_ISREG(st.st_mode):
+        raise TrialError(path, None, "not a regular file (a FIFO, device or folder)")
     h = hashlib.sha256()
     with open(path, "rb") as fh:
         for chunk in iter(lambda: fh.read(1 << 20), b""):

@@ -48,6 +48,7 @@ import numpy as np
 import pandas as pd
 
 from .errors import TrialError
+from .fsguard import read_input
 from .io import atomic_write
 
 __all__ = [
@@ -117,12 +118,7 @@ class _Csv:
 
 def _read_text(path: Path) -> str:
     """The text of a file in UTF-8 (a byte-order mark is dropped), else a TrialError."""
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError as exc:
-        raise TrialError(path, None, "file not found") from exc
-    except OSError as exc:
-        raise TrialError(path, None, f"cannot read: {exc}") from exc
+    raw = read_input(path)
     try:
         return raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:

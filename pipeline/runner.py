@@ -8,9 +8,10 @@ output folder itself. The runner
 3. decides per stage (a pure function, ``stage_key``) whether the outputs on disk are up
    to date: same stage version, parameters, input-file hashes and upstream keys, and the
    outputs still hash as recorded → reused; otherwise run,
-4. writes every output atomically (``io.write_table``) and rewrites ``manifest.json``
-   after each stage, so an interrupted run leaves only whole files and a manifest that
-   describes them.
+4. runs the rest as one transaction (``outdir``): under the output folder's lock, new
+   tables go to a staging folder and enter the output folder with the new
+   ``manifest.json`` only when every planned stage has finished, so a failed or killed
+   run leaves the previous complete set as it was.
 
 A stage whose inputs are absent from the trial (``skip`` returns a reason) is skipped
 with that note in the manifest, not an error.
@@ -35,13 +36,23 @@ import pandas as pd
 
 from . import __version__
 from .config import TrialConfig
-from .errors import TrialError
-from .io import atomic_write, file_sha256, read_table, write_json, write_table
+from .errors import TrialError, printable
+from .fsguard import regular_size
+from .io import (
+    MAX_TABLE_BYTES,
+    atomic_write,
+    file_sha256,
+    read_table,
+    read_verified,
+    write_table,
+)
+from .outdir import FolderLock, Staging, output_folder, recover
 from .validate import validate_trial
 
 __all__ = ["Context", "Stage", "StageResult", "Table", "run_trial", "stage_key"]
 
 MANIFEST = "manifest.json"
+MAX_MANIFEST_BYTES = 64 << 20  # a manifest is kilobytes; a larger "manifest" is not one
 
 
 @dataclass(frozen=True)
@@ -72,12 +83,22 @@ class Context:
     out_dir: Path
     log: Callable[[str], None]
     warnings: list[str] = field(default_factory=list)
+    # table → (file, sha256): the runner's record of this run's upstream tables (staged or
+    # reused); None reads ``out_dir`` by name (library use outside a run).
+    sources: Mapping[str, tuple[Path, str]] | None = None
     _cache: dict[str, pd.DataFrame] = field(default_factory=dict)
 
     def table(self, name: str) -> pd.DataFrame:
-        """An upstream stage's output table (read once, then cached)."""
+        """An upstream stage's output table (read once, then cached). In a run it is parsed
+        from bytes checked against the hash recorded when it was written or reused, so it
+        is the table the manifest names, never one another process put there since."""
         if name not in self._cache:
-            self._cache[name] = read_table(self.out_dir / name)
+            if self.sources is None:
+                self._cache[name] = read_table(self.out_dir / name)
+            elif name not in self.sources:
+                raise TrialError(self.out_dir / name, None, "not written by an upstream stage")
+            else:
+                self._cache[name] = read_verified(*self.sources[name])
         return self._cache[name]
 
     def warn(self, msg: str) -> None:
@@ -147,7 +168,7 @@ def _versions() -> dict[str, str]:
 
 
 def _stderr(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
+    print(printable(msg), file=sys.stderr, flush=True)
 
 
 def resolve_stages(registry: Mapping[str, Stage], requested: Iterable[str] | None) -> list[Stage]:
@@ -177,11 +198,17 @@ def resolve_stages(registry: Mapping[str, Stage], requested: Iterable[str] | Non
 
 def _load_manifest(out_dir: Path, registry: Mapping[str, Stage]) -> dict[str, Any]:
     """The last run's manifest, its stage entries reduced to what can be trusted: entries
-    of registered stages, with outputs among those the stage declares. Anything unreadable
-    counts as no manifest (every stage then runs)."""
+    of registered stages, with outputs among those the stage declares, each with a recorded
+    hash. Anything unreadable or of the wrong shape (a symlink, a FIFO, ``"output_hashes":
+    null``, a list where a table belongs) counts as no entry; no manifest at all means every
+    stage runs."""
+    path = out_dir / MANIFEST
+    size = regular_size(path)
+    if size is None or size > MAX_MANIFEST_BYTES:
+        return {}
     try:
-        man = json.loads((out_dir / MANIFEST).read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        man = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError):
         return {}
     if not isinstance(man, dict) or not isinstance(man.get("stages", []), list):
         return {}
@@ -191,17 +218,30 @@ def _load_manifest(out_dir: Path, registry: Mapping[str, Stage]) -> dict[str, An
             continue
         declared = set(registry[e["name"]].outputs)
         outs = e.get("outputs", [])
-        e["outputs"] = [n for n in outs if n in declared] if isinstance(outs, list) else []
+        hashes = e.get("output_hashes", {})
+        if not isinstance(outs, list) or not isinstance(hashes, dict):
+            continue
+        e["outputs"] = [n for n in outs if isinstance(n, str) and n in declared]
+        e["output_hashes"] = {
+            n: h for n, h in hashes.items() if n in e["outputs"] and isinstance(h, str)
+        }
+        if not isinstance(e.get("key"), str) or not isinstance(e.get("status"), str):
+            e["status"] = "unknown"  # not reusable; its outputs are still dfpipe's own
         stages.append(e)
     man["stages"] = stages
     return man
 
 
 def _outputs_intact(out_dir: Path, entry: Mapping[str, Any]) -> bool:
+    """Every output of the entry is a regular file (not a symlink, FIFO or device: those are
+    never opened) that hashes as recorded."""
     hashes = entry.get("output_hashes", {})
     for name in entry.get("outputs", []):
         path = out_dir / name
-        if not path.exists() or hashes.get(name) != file_sha256(path):
+        size = regular_size(path)
+        if size is None or size > MAX_TABLE_BYTES or name not in hashes:
+            return False
+        if hashes[name] != file_sha256(path):
             return False
     return True
 
@@ -213,12 +253,6 @@ def _downstream(registry: Mapping[str, Stage], name: str) -> list[str]:
         if below & set(st.requires):
             below.add(n)
     return [n for n in registry if n in below and n != name]
-
-
-def _remove_outputs(out_dir: Path, entry: Mapping[str, Any] | None) -> None:
-    """Delete the files an earlier manifest entry lists as the stage's outputs (only those)."""
-    for name in (entry or {}).get("outputs", []):
-        (out_dir / name).unlink(missing_ok=True)
 
 
 def _refresh(
@@ -237,42 +271,33 @@ def _refresh(
     ]
 
 
-def _record_failure(
-    out_dir: Path,
-    manifest: dict[str, Any],
-    registry: Mapping[str, Stage],
-    stage: Stage,
-    entries: dict[str, dict[str, Any]],
-    previous: dict[str, dict[str, Any]],
-    exc: Exception,
-) -> None:
-    """A stage raised: keep the folder consistent before the error propagates.
-
-    The failed stage's outputs from an earlier run, and those of every stage that depends on
-    it, no longer follow from the inputs: they are removed (dfpipe's own files only, as the
-    manifest lists them), and the manifest records the failure.
-    """
-    _remove_outputs(out_dir, previous.get(stage.name))
-    entries[stage.name] = {"name": stage.name, "status": "failed", "error": str(exc),
-                           "outputs": []}  # fmt: skip
-    for n in _downstream(registry, stage.name):
-        _remove_outputs(out_dir, entries.pop(n, None) or previous.get(n))
-        previous.pop(n, None)
-    _refresh(manifest, registry, entries, previous)
-    manifest["failed"] = stage.name
-    if out_dir.exists():
-        write_json(out_dir / MANIFEST, manifest)
+def _record(entries: Iterable[Mapping[str, Any]]) -> list[tuple]:
+    """What a manifest says about the folder's files (not when or how fast): equal records
+    of the last and this run mean nothing to write."""
+    return [
+        (
+            e.get("name"),
+            e.get("status") == "skipped",
+            e.get("key"),
+            tuple(e.get("outputs", [])),
+            json.dumps(e.get("output_hashes", {}), sort_keys=True),
+        )
+        for e in entries
+    ]
 
 
 def _run_stage(
     stage: Stage,
     config: TrialConfig,
     out_dir: Path,
+    staging: Staging,
+    sources: dict[str, tuple[Path, str]],
     params: Mapping[str, Any],
     log: Callable[[str], None],
 ) -> dict[str, Any]:
-    """Compute one stage and write its outputs atomically → the manifest entry's results."""
-    ctx = Context(config, out_dir, log)
+    """Compute one stage and write its outputs into the staging folder → the manifest
+    entry's results. ``sources`` (table → where it is and its hash) gains the outputs."""
+    ctx = Context(config, out_dir, log, sources=sources)
     t0 = time.perf_counter()
     result = stage.compute(ctx)
     produced = set(result.tables) | set(result.texts)
@@ -280,24 +305,29 @@ def _run_stage(
         raise RuntimeError(
             f"stage {stage.name} returned {sorted(produced)}, declared {list(stage.outputs)}"
         )
+    hashes: dict[str, str] = {}
     for name, text in result.texts.items():
-        with atomic_write(out_dir / name) as tmp:
-            tmp.write_text(text)
+        data = text.encode()
+        with atomic_write(staging.path(name)) as tmp:
+            tmp.write_bytes(data)
+        hashes[name] = hashlib.sha256(data).hexdigest()
     for name, table in result.tables.items():
         df = table.df
         if "trial" not in df.columns:
             df = df.assign(trial=config.name)
             df = df[["trial", *table.df.columns]]
-        write_table(
-            out_dir / name, df, units=table.units, stage=stage.name,
+        hashes[name] = write_table(
+            staging.path(name), df, units=table.units, stage=stage.name,
             params={**params, **result.params},
         )  # fmt: skip
+    for name in stage.outputs:
+        sources[name] = (staging.path(name), hashes[name])
     seconds = time.perf_counter() - t0
     log(f"{stage.name}: done in {seconds:.2f} s → {', '.join(stage.outputs)}")
     return {
         "status": "run",
         "outputs": list(stage.outputs),
-        "output_hashes": {n: file_sha256(out_dir / n) for n in stage.outputs},
+        "output_hashes": {n: hashes[n] for n in stage.outputs},
         "seconds": round(seconds, 3),
         "summary": result.summary,
         "settled": result.params,
@@ -317,19 +347,47 @@ def run_trial(
     """Validate the trial, then run its stages into ``out_dir`` (default TRIAL/dfpipe) → the
     manifest dict. Bad input raises ``TrialError`` before anything is written.
 
+    The run is a transaction (``outdir``): it holds the folder's lock (``FolderBusy`` when
+    another run has it), stages every new file apart and commits them together at the end,
+    so until then, and whatever fails, the folder keeps the previous complete set. A run
+    that changes nothing writes nothing (it succeeds in a read-only folder).
+
     force : recompute the requested stages (all, when none are named) even when their
         outputs are up to date; their upstream stages are still reused when they can be.
     """
-    out_dir = Path(out_dir) if out_dir is not None else config.root / "dfpipe"
+    out_dir = output_folder(config.root, out_dir)
     plan = resolve_stages(registry, stages)
     # The whole trial is checked before any stage starts, so bad input leaves no output.
     for note in validate_trial(config):
         if note.startswith("note:"):  # advice; the inventory is for `dfpipe validate`
             log(note)
-    requested = {s.name for s in plan} if stages is None else set(stages)
-    previous = {e["name"]: e for e in _load_manifest(out_dir, registry).get("stages", [])}
     hashes = {config.rel(p): file_sha256(p) for p in config.input_files() if p.exists()}
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with FolderLock(out_dir, log):
+        recover(out_dir, log)
+        staging = Staging(out_dir)
+        try:
+            return _transaction(config, registry, out_dir, plan, stages, force, hashes,
+                                staging, log)  # fmt: skip
+        finally:
+            staging.discard()
 
+
+def _transaction(
+    config: TrialConfig,
+    registry: Mapping[str, Stage],
+    out_dir: Path,
+    plan: list[Stage],
+    stages: Iterable[str] | None,
+    force: bool,
+    hashes: Mapping[str, str],
+    staging: Staging,
+    log: Callable[[str], None],
+) -> dict[str, Any]:
+    """The stages of one run, under the folder's lock; commits what changed."""
+    requested = {s.name for s in plan} if stages is None else set(stages)
+    last = _load_manifest(out_dir, registry).get("stages", [])
+    previous = {e["name"]: e for e in last}
     manifest: dict[str, Any] = {
         "trial": config.name,
         "trial_folder": str(config.root),
@@ -341,6 +399,8 @@ def run_trial(
     }
     keys: dict[str, str] = {}
     entries: dict[str, dict[str, Any]] = {}
+    sources: dict[str, tuple[Path, str]] = {}  # table → (file, sha256) for ctx.table
+    remove: set[str] = set()  # outputs of the last run that no longer follow from the trial
     common = {"trial": config.name, "units": config.units}
     t_all = time.perf_counter()
     for stage in plan:
@@ -353,7 +413,7 @@ def run_trial(
         old = previous.get(stage.name)
         if reason is not None:
             # An earlier run's tables no longer describe this trial: remove them.
-            _remove_outputs(out_dir, old)
+            remove.update((old or {}).get("outputs", []))
             entry.update(status="skipped", reason=reason, outputs=[])
             log(f"{stage.name}: skipped ({reason})")
         elif (
@@ -361,17 +421,16 @@ def run_trial(
             and old is not None
             and old.get("key") == key
             and old.get("status") in ("run", "reused")
+            and set(old["outputs"]) == set(stage.outputs)
             and _outputs_intact(out_dir, old)
         ):
             entry = {**old, "status": "reused"}
+            for n in old["outputs"]:
+                sources[n] = (out_dir / n, old["output_hashes"][n])
             log(f"{stage.name}: up to date, reused")
         else:
             log(f"{stage.name}: running")
-            try:
-                entry.update(_run_stage(stage, config, out_dir, params, log))
-            except Exception as exc:
-                _record_failure(out_dir, manifest, registry, stage, entries, previous, exc)
-                raise
+            entry.update(_run_stage(stage, config, out_dir, staging, sources, params, log))
         entries[stage.name] = entry
         changed = old is None or old.get("key") != key
         if entry["status"] in ("run", "skipped") and changed:
@@ -379,14 +438,20 @@ def run_trial(
             planned = {st.name for st in plan}
             for n in _downstream(registry, stage.name):
                 if n not in planned and previous.get(n, {}).get("status") in ("run", "reused"):
-                    _remove_outputs(out_dir, previous.pop(n))
+                    remove.update(previous.pop(n).get("outputs", []))
                     manifest.setdefault("removed", []).append(n)
                     log(f"{n}: removed (it was built on the previous {stage.name}; run it again)")
-        _refresh(manifest, registry, entries, previous)
-        if entry["status"] != "skipped" or out_dir.exists():
-            write_json(out_dir / MANIFEST, manifest)
+    _refresh(manifest, registry, entries, previous)
     manifest["finished"] = datetime.now(UTC).isoformat(timespec="seconds")
     manifest["seconds"] = round(time.perf_counter() - t_all, 3)
-    if out_dir.exists():
-        write_json(out_dir / MANIFEST, manifest)
+    if staging.files or remove or _record(manifest["stages"]) != _record(last):
+        staging.commit(manifest, remove)
+        return manifest
+    # Every output is as the last manifest says: the new one only says "reused". A folder
+    # that cannot take it (read-only, full) keeps the last one, which is as true.
+    try:
+        staging.commit(manifest, remove)
+    except OSError as exc:
+        staging.discard()
+        log(f"note: everything up to date; manifest.json left as it was ({exc.strerror})")
     return manifest

@@ -28,6 +28,7 @@ import numpy as np
 from .camfiles import read_anipose, read_profile
 from .config import TrialConfig
 from .errors import TrialError
+from .fsguard import check_input
 from .pointfiles import PointTable, read_control, read_dlt, read_xypts, read_xyz
 from .smoothing import window_samples
 
@@ -226,6 +227,8 @@ def validate_trial(cfg: TrialConfig) -> list[str]:
     Reads every data file of the trial in full (the sample trial's in ≈ 0.15 s).
     """
     notes: list[str] = []
+    for path in cfg.input_files():  # regular files within the size limit, before any read
+        check_input(path)
     cal = cfg.calibration
     if cal is not None:
         C = cfg.cameras.n

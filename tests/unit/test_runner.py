@@ -39,31 +39,32 @@ def test_trial_name_and_units_enter_every_stage_key(tmp_path):
     assert _statuses(man)["triangulation"] == "run"
 
 
-def test_a_failed_stage_removes_its_stale_outputs_and_those_after_it(tmp_path):
+def _folder(out) -> dict[str, bytes]:
+    """Every file of an output folder (hidden ones too) and its bytes."""
+    return {p.name: p.read_bytes() for p in sorted(out.iterdir())}
+
+
+def test_a_failed_stage_leaves_the_previous_complete_set_as_it_was(tmp_path):
     write_dlt_trial(tmp_path)
     cfg = load_trial(tmp_path)
     out = tmp_path / "dfpipe"
     run_trial(cfg, REGISTRY, log=_quiet)
-    assert (out / "points3d.parquet").exists()
+    before = _folder(out)
+    assert {"calibration.parquet", "points3d.parquet", "manifest.json"} == set(before)
 
     def broken(ctx):
         raise TrialError(ctx.config.toml_path, "tracks", "made to fail")
 
-    registry = dict(REGISTRY)
-    registry["calibration"] = replace(REGISTRY["calibration"], compute=broken, version=99)
-    with pytest.raises(TrialError, match="made to fail"):
-        run_trial(cfg, registry, log=_quiet)
-    # calibration failed: its old table and the triangulation built on it are gone
-    assert not (out / "calibration.parquet").exists()
-    assert not (out / "points3d.parquet").exists()
-    man = json.loads((out / "manifest.json").read_text())
-    assert man["failed"] == "calibration"
-    assert _statuses(man) == {"calibration": "failed"}
-    assert "made to fail" in man["stages"][0]["error"]
-    assert not list(out.glob(".*.tmp"))  # atomic_write's temporaries
-    # the next good run recomputes everything
+    for failing in ("calibration", "triangulation"):
+        registry = dict(REGISTRY)
+        registry[failing] = replace(REGISTRY[failing], compute=broken, version=99)
+        with pytest.raises(TrialError, match="made to fail"):
+            run_trial(cfg, registry, log=_quiet)
+        # nothing committed: the same files, byte for byte, no staging folder, no lock
+        assert _folder(out) == before
+    # the next good run finds everything up to date
     man = run_trial(cfg, REGISTRY, log=_quiet)
-    assert _statuses(man)["calibration"] == "run" and _statuses(man)["triangulation"] == "run"
+    assert _statuses(man)["calibration"] == _statuses(man)["triangulation"] == "reused"
 
 
 def test_a_stage_that_becomes_skipped_removes_its_old_outputs(tmp_path):
@@ -79,21 +80,21 @@ def test_a_stage_that_becomes_skipped_removes_its_old_outputs(tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["calibration.parquet", "manifest.json"]
 
 
-def test_a_failure_removes_dependent_outputs_outside_the_plan_too(tmp_path):
+def test_a_failure_outside_the_full_plan_keeps_every_table(tmp_path):
     write_dlt_trial(tmp_path)
     cfg = load_trial(tmp_path)
     out = tmp_path / "dfpipe"
     run_trial(cfg, REGISTRY, log=_quiet)
+    before = _folder(out)
 
     def broken(ctx):
-        raise TrialError(ctx.config.toml_path, "x", "made to fail")
+        raise RuntimeError("a bug")
 
     registry = dict(REGISTRY)
     registry["calibration"] = replace(REGISTRY["calibration"], compute=broken, version=99)
-    with pytest.raises(TrialError):
+    with pytest.raises(RuntimeError):
         run_trial(cfg, registry, stages=["calibration"], log=_quiet)  # triangulation not planned
-    assert not (out / "points3d.parquet").exists()
-    assert _statuses(json.loads((out / "manifest.json").read_text())) == {"calibration": "failed"}
+    assert _folder(out) == before
 
 
 def test_manifest_is_strict_json(tmp_path):
