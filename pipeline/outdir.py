@@ -120,6 +120,9 @@ class FolderLock:
                 if exc.errno == errno.ELOOP:  # a symlink in our lock's place: never follow it
                     os.unlink(self.path)
                     continue
+                if exc.errno == errno.ENOENT:  # an empty folder just removed by its maker
+                    self.path.parent.mkdir(parents=True, exist_ok=True)
+                    continue
                 if exc.errno not in (errno.EACCES, errno.EPERM, errno.EROFS):
                     raise
                 try:  # read-only folder: lock the file that is there, if any

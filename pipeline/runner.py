@@ -19,6 +19,7 @@ with that note in the manifest, not an error.
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import hashlib
 import json
@@ -362,15 +363,21 @@ def run_trial(
         if note.startswith("note:"):  # advice; the inventory is for `dfpipe validate`
             log(note)
     hashes = {config.rel(p): file_sha256(p) for p in config.input_files() if p.exists()}
+    made = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)
-    with FolderLock(out_dir, log):
-        recover(out_dir, log)
-        staging = Staging(out_dir)
-        try:
-            return _transaction(config, registry, out_dir, plan, stages, force, hashes,
-                                staging, log)  # fmt: skip
-        finally:
-            staging.discard()
+    try:
+        with FolderLock(out_dir, log):
+            recover(out_dir, log)
+            staging = Staging(out_dir)
+            try:
+                return _transaction(config, registry, out_dir, plan, stages, force, hashes,
+                                    staging, log)  # fmt: skip
+            finally:
+                staging.discard()
+    finally:
+        if made:  # a run that committed nothing leaves no trace, not even the folder
+            with contextlib.suppress(OSError):
+                out_dir.rmdir()
 
 
 def _transaction(

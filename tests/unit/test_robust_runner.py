@@ -124,7 +124,7 @@ def test_defect2_a_full_disk_on_a_first_run_leaves_no_partial_set(trial, monkeyp
     with pytest.raises(OSError) as exc:
         run_trial(load_trial(trial), REGISTRY, log=_quiet)
     assert exc.value.errno == errno.ENOSPC
-    assert list(out.iterdir()) == []  # no table, no staging folder, no lock
+    assert not out.exists()  # no table, no staging folder, no lock: not even the folder
 
 
 def test_defect3_an_error_inside_a_stage_keeps_the_previous_outputs(trial, capsys):
