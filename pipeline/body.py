@@ -50,6 +50,7 @@ __all__ = [
     "continuous_euler_guided",
     "fit_rigid",
     "intersect_lines",
+    "landmarks_spread",
     "to_yframe",
     "yframe_axes",
 ]
@@ -169,6 +170,25 @@ def anatomy_template(yframe: np.ndarray, landmarks: np.ndarray, *, iters: int = 
         mean = local.mean(axis=0)
         ref = to_yframe(mean, mean[:3])
     return Template(ref[:3], ref[3:], len(pts), rms)
+
+
+COLLINEAR_RTOL = 1e-3
+"""Distance of R from the line FL–FR, relative to the landmarks' largest separation, below
+which they define no body axes (a 50 mm dragonfly: R within 0.05 mm of the line)."""
+
+
+def landmarks_spread(front_left: np.ndarray, front_right: np.ndarray, rear: np.ndarray) -> float:
+    """How far the landmarks FL, FR, R (each (3,)) are from one line: the distance of R from
+    the line FL–FR over their largest separation (0 collinear or coincident, ≈ 1 for a
+    well-spread triangle; NaN points give NaN)."""
+    FL, FR, Rr = (np.asarray(p, dtype=float) for p in (front_left, front_right, rear))
+    base = np.linalg.norm(FL - FR)
+    scale = max(base, np.linalg.norm(Rr - FR), np.linalg.norm(Rr - FL))
+    if not np.isfinite(scale):
+        return float("nan")
+    if not base > 0:
+        return 0.0
+    return float(np.linalg.norm(np.cross(Rr - FR, FL - FR)) / base / scale)
 
 
 def body_axes(front_left: np.ndarray, front_right: np.ndarray, rear: np.ndarray) -> np.ndarray:

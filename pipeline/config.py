@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import codecs
 import difflib
+import math
 import os
 import tomllib
 from collections.abc import Mapping
@@ -40,6 +41,20 @@ WINGS = ("LF", "RF", "LH", "RH")
 STATIONS = ("inner", "mid", "outer")
 UNITS = ("mm", "m")
 DISTORTIONS = ("none", "radial2")
+
+# Physical ranges of trial.toml's numbers (inclusive). Far wider than any real recording, so
+# they only catch typos, overflows and sentinels (inf, 1e300), which would otherwise fail
+# deep inside a stage or give useless output; each is named in the README.
+FPS_RANGE = (1.0, 1e7)  # frames per second: a webcam to the fastest high-speed cameras
+WINGBEAT_RANGE = (0.1, 5000.0)  # Hz, and below the Nyquist frequency fps / 2
+WINDOW_RANGE = (1e-3, 100.0)  # smoothing windows, in wingbeats
+FRAME_LIMIT = 10**15  # |first_frame|: frame numbers stay exact as float64, far from int64's end
+IMAGE_SIDE_RANGE = (1, 100_000)  # px per side
+FOCAL_RANGE = (1.0, 1e6)  # px
+OUTLIER_RANGE = (1e-3, 1e6)  # px
+WAND_RANGE_MM = (1.0, 10_000.0)  # a wand of 1 mm to 10 m
+COM_LIMIT_MM = 1000.0  # com_in_yframe: within 1 m of the y-frame's origin
+_MM_PER_UNIT = {"mm": 1.0, "m": 1000.0}
 
 
 @dataclass(frozen=True)
@@ -222,19 +237,30 @@ class _Section:
         return self.table[key]
 
     def number(
-        self, key: str, default: Any = None, *, required: bool = False, positive: bool = False
+        self,
+        key: str,
+        default: Any = None,
+        *,
+        required: bool = False,
+        positive: bool = False,
+        within: tuple[float, float] | None = None,
+        unit: str = "",
     ) -> float | None:
+        """A finite number (TOML's inf and nan are refused), > 0 if ``positive``, inside the
+        inclusive range ``within`` if given (``unit`` for the message)."""
         v = self.get(key, default, required=required)
         if v is None:
             return None
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise self.err(key, f"must be a number, got {v!r}")
-        if positive and not v > 0:
-            raise self.err(key, f"must be positive, got {v!r}")
-        return float(v)
+        return _finite(self.err, key, v, positive=positive, within=within, unit=unit)
 
     def integer(
-        self, key: str, default: Any = None, *, required: bool = False, minimum: int | None = None
+        self,
+        key: str,
+        default: Any = None,
+        *,
+        required: bool = False,
+        minimum: int | None = None,
+        maximum: int | None = None,
     ) -> int | None:
         v = self.get(key, default, required=required)
         if v is None:
@@ -243,6 +269,8 @@ class _Section:
             raise self.err(key, f"must be an integer, got {v!r}")
         if minimum is not None and v < minimum:
             raise self.err(key, f"must be ≥ {minimum}, got {v}")
+        if maximum is not None and v > maximum:
+            raise self.err(key, f"must be ≤ {maximum}, got {v}")
         return v
 
     def string(
@@ -299,6 +327,29 @@ class _Section:
         if full.is_dir():
             raise self.err(key, f"path {v!r} is a folder, expected a file")
         return full
+
+
+def _finite(
+    err: Any,
+    key: str,
+    v: Any,
+    *,
+    positive: bool = False,
+    within: tuple[float, float] | None = None,
+    unit: str = "",
+) -> float:
+    """``v`` as a finite float, or ``err(key, message)`` raised: not a number, inf/nan, not
+    positive, outside ``within``."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise err(key, f"must be a number, got {v!r}")
+    if not math.isfinite(v):
+        raise err(key, f"must be a finite number, got {v!r}")
+    if positive and not v > 0:
+        raise err(key, f"must be positive, got {v!r}")
+    if within is not None and not within[0] <= v <= within[1]:
+        u = f" {unit}" if unit else ""
+        raise err(key, f"must be within {within[0]:g}–{within[1]:g}{u}, got {v!r}")
+    return float(v)
 
 
 _TOP = (
@@ -376,14 +427,25 @@ def parse_trial(raw: dict, root: Path, src: Path, default_name: str | None = Non
         top.get("trial", required=True),
         ("name", "fps", "first_frame", "wingbeat_hz", "units"),
     )
-    fps = trial.number("fps", required=True, positive=True)
+    fps = trial.number("fps", required=True, positive=True, within=FPS_RANGE, unit="fps")
+    hz = trial.number("wingbeat_hz", positive=True, within=WINGBEAT_RANGE, unit="Hz")
+    if hz is not None and hz > fps / 2:
+        raise trial.err(
+            "wingbeat_hz",
+            f"{hz:g} Hz is above half the frame rate ({fps:g} fps / 2): a wingbeat needs at "
+            "least two frames",
+        )
+    name = trial.string("name", default_name or root.name)
+    if trial.has("name") and (not name.strip() or not name.isprintable()):
+        raise trial.err("name", f"must be printable text, not empty, got {name!r}")
+    units = trial.string("units", "mm", choices=UNITS)
     kw: dict[str, Any] = dict(
         root=root,
-        name=trial.string("name", default_name or root.name),
+        name=name,
         fps=fps,
-        first_frame=trial.integer("first_frame", 1),
-        wingbeat_hz=trial.number("wingbeat_hz", positive=True),
-        units=trial.string("units", "mm", choices=UNITS),
+        first_frame=trial.integer("first_frame", 1, minimum=-FRAME_LIMIT, maximum=FRAME_LIMIT),
+        wingbeat_hz=hz,
+        units=units,
         raw=raw,
     )
 
@@ -413,6 +475,7 @@ def parse_trial(raw: dict, root: Path, src: Path, default_name: str | None = Non
             ),
             root,
             kw.get("cameras"),
+            units,
         )
         if "cameras" not in kw:
             raise TrialError(src, "[cameras] names", "required with [calibration]")
@@ -472,14 +535,15 @@ def parse_trial(raw: dict, root: Path, src: Path, default_name: str | None = Non
             root,
             is3d,
             has_rig,
+            units,
         )
 
     if top.has("smoothing"):
         sm = _Section(
             src, "smoothing", raw["smoothing"], ("body_window", "wing_window", "wing_markers")
         )
-        kw["body_window"] = sm.number("body_window", 0.8, positive=True)
-        kw["wing_window"] = sm.number("wing_window", 0.4, positive=True)
+        kw["body_window"] = sm.number("body_window", 0.8, within=WINDOW_RANGE, unit="wingbeats")
+        kw["wing_window"] = sm.number("wing_window", 0.4, within=WINDOW_RANGE, unit="wingbeats")
         flag = sm.get("wing_markers", False)
         if not isinstance(flag, bool):
             raise sm.err("wing_markers", f"must be true or false, got {flag!r}")
@@ -494,7 +558,7 @@ def parse_trial(raw: dict, root: Path, src: Path, default_name: str | None = Non
         elif isinstance(v, str) or v is True:
             raise tri.err("outlier_px", f'must be "auto", false or a number of px, got {v!r}')
         else:
-            kw["outlier_px"] = tri.number("outlier_px", positive=True)
+            kw["outlier_px"] = tri.number("outlier_px", within=OUTLIER_RANGE, unit="px")
 
     cfg = TrialConfig(**kw)
     _check_point_numbers(cfg, src)
@@ -557,17 +621,24 @@ def _cameras(sec: _Section) -> CamerasConfig:
                 f"({len(names)} cameras), got {sizes!r}",
             )
         # Whole pixels; 1024.0 (as some tools write it) is 1024.
+        lo, hi = IMAGE_SIDE_RANGE
         for name, s in zip(names, sizes, strict=True):
-            if not all(x > 0 and float(x).is_integer() for x in s):
+            if not all(math.isfinite(x) and x > 0 and float(x).is_integer() for x in s):
                 raise sec.err(
                     "image_size",
                     f"camera {name}: width and height must be positive whole pixels, got {s!r}",
+                )
+            if not all(lo <= x <= hi for x in s):
+                raise sec.err(
+                    "image_size", f"camera {name}: sides must be within {lo}–{hi} px, got {s!r}"
                 )
         sizes = tuple((int(w), int(h)) for w, h in sizes)
     return CamerasConfig(tuple(names), sec.string("origin", "bottom-left", choices=ORIGINS), sizes)
 
 
-def _calibration(sec: _Section, root: Path, cams: CamerasConfig | None) -> CalibrationConfig:
+def _calibration(
+    sec: _Section, root: Path, cams: CamerasConfig | None, units: str = "mm"
+) -> CalibrationConfig:
     sources = [k for k in ("dlt", "wand", "control", "anipose") if sec.has(k)]
     if len(sources) != 1:
         raise sec.err(
@@ -585,7 +656,14 @@ def _calibration(sec: _Section, root: Path, cams: CamerasConfig | None) -> Calib
     if kw["profile"] is not None and kw["distortion"] != "none":
         raise sec.err("distortion", "the camera profile gives the lens: leave distortion out")
     if source == "wand":
-        kw["wand_length"] = sec.number("wand_length", required=True, positive=True)
+        scale = _MM_PER_UNIT[units]
+        kw["wand_length"] = sec.number(
+            "wand_length",
+            required=True,
+            positive=True,
+            within=(WAND_RANGE_MM[0] / scale, WAND_RANGE_MM[1] / scale),
+            unit=units,
+        )
     elif sec.has("wand_length"):
         raise sec.err("wand_length", "only used with wand")
     if source != "wand":
@@ -611,6 +689,8 @@ def _calibration(sec: _Section, root: Path, cams: CamerasConfig | None) -> Calib
             or (cams is not None and len(vals) not in (1, cams.n))
         ):
             raise sec.err("focal_px", f"must be a positive number or one per camera, got {f!r}")
+        for x in vals:
+            _finite(sec.err, "focal_px", x, within=FOCAL_RANGE, unit="px")
         kw["focal_px"] = tuple(float(x) for x in vals)
     return CalibrationConfig(**kw)
 
@@ -642,7 +722,7 @@ def _wing(sec: _Section, name: str) -> WingConfig:
     return WingConfig(name, stations, span)
 
 
-def _com(sec: _Section, root: Path, tracks_3d: bool, has_rig: bool) -> ComConfig:
+def _com(sec: _Section, root: Path, tracks_3d: bool, has_rig: bool, units: str = "mm") -> ComConfig:
     """Hangs in a point file, or ``com_in_yframe``: either, not both (nor parts of both)."""
     civ = sec.get("com_in_yframe")
     if civ is not None:
@@ -659,6 +739,9 @@ def _com(sec: _Section, root: Path, tracks_3d: bool, has_rig: bool) -> ComConfig
             and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in civ)
         ):
             raise sec.err("com_in_yframe", f"must be [x, y, z], got {civ!r}")
+        lim = COM_LIMIT_MM / _MM_PER_UNIT[units]
+        for x in civ:
+            _finite(sec.err, "com_in_yframe", x, within=(-lim, lim), unit=f"{units} (1 m)")
         return ComConfig(com_in_yframe=tuple(float(x) for x in civ))
     hangs_raw = sec.get("hangs", required=True)
     if not isinstance(hangs_raw, list) or len(hangs_raw) < 2:

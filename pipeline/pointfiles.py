@@ -64,10 +64,15 @@ __all__ = [
     "write_xyz",
 ]
 
+MAX_COLUMNS = 100_000
+"""Most columns of a point file: 100 cameras × 500 points × 2 (a header of millions of
+columns is refused at once, not parsed)."""
+
 _BOUND = "1e9"  # the largest |value| in a point file (px, mm or m), see the module docstring
 
 _XY_RE = re.compile(r"^(?P<pt>.+)_cam(?P<cam>\d+)_(?P<ax>[XYUV])$", re.IGNORECASE)
 _XYZ_RE = re.compile(r"^(?P<pt>.+)_(?P<ax>[XYZ])$", re.IGNORECASE)
+_NUMBER = re.compile(r"\s*[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?\s*$")  # a finite decimal
 _MISSING = frozenset({"", "nan", "-nan", "+nan", "na"})  # compared stripped and lower-cased
 _LINE_BREAK = re.compile(rb"\r\n|\r|\n")
 _PIXEL_PAIR = "a camera sees a point with both pixel coordinates or neither"
@@ -143,6 +148,9 @@ def _read_csv(path: Path, header_only: bool = False, text: str | None = None) ->
     text : the file's text when already read (``_read_text``), else it is read here.
     """
     text = _read_text(path) if text is None else text
+    end_of_header = text.find("\n")
+    if text.count(",", 0, end_of_header if end_of_header >= 0 else len(text)) >= MAX_COLUMNS:
+        _check_columns(path, [""] * (MAX_COLUMNS + 1), "")  # refused before it is split
     reader = csv.reader(io.StringIO(text, newline=""))
     records: list[tuple[int, list[str]]] = []  # (first line, fields)
     end = 0
@@ -305,6 +313,13 @@ def _check_columns(path: Path, cols: list[str], example: str) -> None:
     as a whole rather than with the first column it spoils. example : a header cell of the
     file's kind, for the message.
     """
+    if len(cols) > MAX_COLUMNS:
+        raise TrialError(
+            path,
+            "header",
+            f"more than {MAX_COLUMNS} columns, the most dfpipe reads (e.g. 500 points in 100 "
+            "cameras)",
+        )
     if len(cols) == 1:
         for delim, name in ((";", "';'"), ("\t", "tab")):
             if delim in cols[0]:
@@ -314,9 +329,8 @@ def _check_columns(path: Path, cols: list[str], example: str) -> None:
                     f"one column {_q(cols[0])}: the file seems to use {name} as delimiter; "
                     "dfpipe reads comma-separated files",
                 )
-    values, _ = _parse(pd.Series(cols, dtype=object))
-    if np.isfinite(values).any():
-        j = int(np.flatnonzero(np.isfinite(values))[0])
+    j = next((j for j, c in enumerate(cols) if _NUMBER.match(c.strip().strip('"'))), None)
+    if j is not None:
         raise TrialError(
             path,
             f"column {j + 1} {_q(cols[j])}",
@@ -343,10 +357,31 @@ def _same_coordinate(path: Path, cols: list[str], i: int, j: int) -> TrialError:
     )
 
 
+def _fill_index(
+    path: Path, cols: list[str], shape: tuple[int, ...], entries: list[tuple[int, ...]]
+) -> np.ndarray:
+    """Index array of ``shape`` → column, -1 where no column; entries: (*slot, column).
+    Vectorised (a header of 60,000 columns in milliseconds); a slot named by two columns is
+    an error naming the first such pair in column order."""
+    index = np.full(shape, -1)
+    if not entries:
+        return index
+    e = np.asarray(entries)
+    flat = np.ravel_multi_index(tuple(e[:, :-1].T), shape)
+    if len(np.unique(flat)) < len(flat):  # the error path: find the pair as written
+        first: dict[int, int] = {}
+        for f, j in zip(flat.tolist(), e[:, -1].tolist(), strict=True):
+            if f in first:
+                raise _same_coordinate(path, cols, first[f], j)
+            first[f] = j
+    index.reshape(-1)[flat] = e[:, -1]
+    return index
+
+
 def _layout_2d(path: Path, cols: list[str], n_cameras: int) -> tuple[list[str], np.ndarray]:
     """Map header columns to (point, camera, axis) → column index; names in first-seen order."""
     _check_columns(path, cols, "pt1_cam1_X")
-    names: list[str] = []
+    number: dict[str, int] = {}  # point label → its number (from 0): first-seen order
     entries = []
     for j, col in enumerate(cols):
         m = _XY_RE.match(col)
@@ -357,21 +392,17 @@ def _layout_2d(path: Path, cols: list[str], n_cameras: int) -> tuple[list[str], 
                 "expected a header like pt1_cam1_X (or NAME_cam1_U)",
             )
         pt, cam, ax = m["pt"], int(m["cam"]), m["ax"].upper()
-        if pt not in names:
-            names.append(pt)
+        number.setdefault(pt, len(number))
         if not 1 <= cam <= n_cameras:
             raise TrialError(
                 path,
                 f"column {_q(col)}",
                 f"names camera {cam}, but the trial has {n_cameras} cameras",
             )
-        entries.append((names.index(pt), cam - 1, 0 if ax in "XU" else 1, j))
+        entries.append((number[pt], cam - 1, 0 if ax in "XU" else 1, j))
+    names = list(number)
     n_pts = len(names)
-    index = np.full((n_pts, n_cameras, 2), -1)
-    for p, c, a, j in entries:
-        if index[p, c, a] >= 0:
-            raise _same_coordinate(path, cols, int(index[p, c, a]), j)
-        index[p, c, a] = j
+    index = _fill_index(path, cols, (n_pts, n_cameras, 2), entries)
     if len(cols) != n_pts * n_cameras * 2:
         raise TrialError(
             path,
@@ -389,20 +420,15 @@ def _layout_2d(path: Path, cols: list[str], n_cameras: int) -> tuple[list[str], 
 def _layout_3d(path: Path, cols: list[str]) -> tuple[list[str], np.ndarray]:
     """Map header columns to (point, axis) → column index; names in first-seen order."""
     _check_columns(path, cols, "pt1_X")
-    names: list[str] = []
+    number: dict[str, int] = {}  # point label → its number (from 0): first-seen order
     entries = []
     for j, col in enumerate(cols):
         m = _XYZ_RE.match(col)
         if not m:
             raise TrialError(path, f"column {j + 1} {_q(col)}", "expected a header like pt1_X")
-        if m["pt"] not in names:
-            names.append(m["pt"])
-        entries.append((names.index(m["pt"]), "XYZ".index(m["ax"].upper()), j))
-    index = np.full((len(names), 3), -1)
-    for p, a, j in entries:
-        if index[p, a] >= 0:
-            raise _same_coordinate(path, cols, int(index[p, a]), j)
-        index[p, a] = j
+        entries.append((number.setdefault(m["pt"], len(number)), "XYZ".index(m["ax"].upper()), j))
+    names = list(number)
+    index = _fill_index(path, cols, (len(names), 3), entries)
     if len(cols) != 3 * len(names):
         raise TrialError(
             path,

@@ -58,6 +58,8 @@ def _read(cfg: TrialConfig, path: Path, is_3d: bool) -> PointTable:
         tab = read_xypts(path, cfg.cameras.n)
     if tab.n_frames == 0:
         raise TrialError(path, None, "no frames: a header and no data rows")
+    if not is_3d:
+        _check_in_image(cfg, path, tab.data, "row")
     return tab
 
 
@@ -174,6 +176,7 @@ def _check_wand(cfg: TrialConfig, tab: PointTable) -> None:
             "seen in a frame where another camera also sees it (each end seen by 2 or more "
             "cameras), so no calibration for it",
         )
+    _check_wand_moves(cfg, tab, usable)
     both = seen[usable].all(axis=1).astype(int)  # (n, C): the camera sees both ends
     shared = both.T @ both
     np.fill_diagonal(shared, -1)  # pairs of two cameras only
@@ -186,6 +189,109 @@ def _check_wand(cfg: TrialConfig, tab: PointTable) -> None:
             f"{names[a]} and {names[b]} in {shared[a, b]}); the first pair of the wand "
             "calibration needs them",
         )
+
+
+DLT_RANK_RTOL = 1e-9
+"""Smallest/largest singular value of a DLT's 3×3 left block below which the coefficients
+describe no camera (all zero, or rank-deficient: no camera centre)."""
+
+WAND_STILL_FRACTION = 0.02
+"""RMS spread of a wand end's pixel positions over the wand frames, as a fraction of the
+image width, below which the wand counts as never moved (a wand held still with 0.3 px of
+digitising jitter gave a 0.49 % wand score and a rig that dropped every tracks view)."""
+
+PIXEL_MARGIN = 1.0
+"""Pixel coordinates may lie this many image sides outside the image (undistortion and
+digitising at the edge move points a little outside); farther is an error when
+``image_size`` is known (a sentinel such as 1e7 px, or another camera's resolution)."""
+
+
+def _check_dlt(cfg: TrialConfig, path: Path, L: np.ndarray) -> None:
+    """Each camera's coefficients describe a camera, and no two cameras are the same.
+
+    L : (C, 11). A DLT whose 3×3 block is singular (all zero, a zero row) has no camera
+    centre; two cameras with the same coefficients, or all cameras at one centre, give no
+    baseline, so every point triangulates to one place.
+    """
+    from dfpipe.calibration.dlt import camera_center, projection_from_dlt
+
+    names = cfg.cameras.names
+    M = projection_from_dlt(L)[:, :, :3]
+    s = np.linalg.svd(M, compute_uv=False)  # (C, 3)
+    for c, name in enumerate(names):
+        if not s[c, 2] > DLT_RANK_RTOL * s[c, 0]:
+            raise TrialError(
+                path,
+                f"column {c + 1} (camera {name})",
+                "these coefficients describe no camera (all zero, or rank-deficient: no "
+                "camera centre)",
+            )
+    for a in range(len(names)):
+        for b in range(a + 1, len(names)):
+            if np.allclose(L[a], L[b], rtol=1e-9, atol=0):
+                raise TrialError(
+                    path,
+                    f"columns {a + 1} and {b + 1} (cameras {names[a]}, {names[b]})",
+                    "identical coefficients: two cameras cannot see from one place "
+                    "(a column copied twice?)",
+                )
+    centres = camera_center(L)
+    spread = np.linalg.norm(centres - centres.mean(axis=0), axis=1).max()
+    if len(names) > 1 and not spread > 1e-9 * max(np.linalg.norm(centres, axis=1).max(), 1e-300):
+        raise TrialError(
+            path, None, "every camera has the same centre: no baseline to triangulate from"
+        )
+
+
+def _check_in_image(cfg: TrialConfig, path: Path, uv: np.ndarray, where: str) -> None:
+    """Pixels (..., C, 2) within ``PIXEL_MARGIN`` image sides of each camera's image.
+
+    where : how a flat index of uv's leading axes is named (``row`` or ``point``).
+    """
+    if cfg.cameras is None or cfg.cameras.image_size is None or not uv.size:
+        return
+    size = np.asarray(cfg.cameras.image_size, dtype=float)  # (C, 2) width, height
+    lo, hi = -PIXEL_MARGIN * size, (1 + PIXEL_MARGIN) * size
+    flat = uv.reshape(-1, *uv.shape[-2:])
+    with np.errstate(invalid="ignore"):
+        bad = (flat < lo) | (flat > hi)  # NaN compares False: missing is fine
+    if not bad.any():
+        return
+    i, c, a = (int(v) for v in np.argwhere(bad)[0])
+    n_per_row = int(np.prod(uv.shape[1:-2])) if uv.ndim > 3 else 1
+    r, p = divmod(i, n_per_row)
+    at = f"row {r + 1} (line {r + 2})" if where == "row" else f"point {r + 1}"
+    pt = f", point {p + 1}" if uv.ndim > 3 else ""
+    w, h = cfg.cameras.image_size[c]
+    raise TrialError(
+        path,
+        f"{at}{pt}, camera {cfg.cameras.names[c]} {'XY'[a]}",
+        f"pixel {flat[i, c, a]:.6g} is far outside the {w}×{h} image ([cameras] image_size; "
+        f"allowed {lo[c, a]:g}…{hi[c, a]:g})",
+    )
+
+
+def _check_wand_moves(cfg: TrialConfig, tab: PointTable, usable: np.ndarray) -> None:
+    """Each camera sees some wand end move by ``WAND_STILL_FRACTION`` of its image width."""
+    if cfg.cameras.image_size is None:
+        return
+    uv = tab.data[usable]  # (n, 2 ends, C, 2)
+    for c, name in enumerate(cfg.cameras.names):
+        width = cfg.cameras.image_size[c][0]
+        spreads = []
+        for end in range(2):
+            pts = uv[:, end, c]
+            pts = pts[np.isfinite(pts).all(axis=1)]
+            if len(pts) >= 2:
+                spreads.append(float(np.sqrt(((pts - pts.mean(axis=0)) ** 2).sum(axis=1).mean())))
+        if spreads and max(spreads) < WAND_STILL_FRACTION * width:
+            raise TrialError(
+                tab.path,
+                f"camera {name}",
+                f"the wand hardly moves: its ends spread over {max(spreads):.3g} px RMS, under "
+                f"{100 * WAND_STILL_FRACTION:g} % of the {width} px image width; a wand "
+                "calibration needs the wand waved through the whole volume",
+            )
 
 
 def _tracks_frames(cfg: TrialConfig, n: int) -> None:
@@ -233,7 +339,7 @@ def validate_trial(cfg: TrialConfig) -> list[str]:
     if cal is not None:
         C = cfg.cameras.n
         if cal.dlt is not None:
-            read_dlt(cal.dlt, C)
+            _check_dlt(cfg, cal.dlt, read_dlt(cal.dlt, C))
         if cal.profile is not None:
             read_profile(cal.profile, C)
         if cal.anipose is not None:
@@ -242,6 +348,7 @@ def validate_trial(cfg: TrialConfig) -> list[str]:
             X, uv = read_control(cal.control, C)
             if len(X) == 0:
                 raise TrialError(cal.control, None, "no control points: a header and no rows")
+            _check_in_image(cfg, cal.control, uv, "row")
             _check_control(cfg, cal.control, X, uv)
             notes.append(f"control: {len(X)} points")
         for key, path, want in (

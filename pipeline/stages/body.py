@@ -28,6 +28,7 @@ import pandas as pd
 from .. import angular
 from ..angular import continuous_quaternion, omega_quaternion
 from ..body import (
+    COLLINEAR_RTOL,
     BodyKinematics,
     ComFit,
     Template,
@@ -36,6 +37,7 @@ from ..body import (
     body_pose,
     com_from_hangs,
     fit_rigid,
+    landmarks_spread,
 )
 from ..config import TrialConfig
 from ..errors import TrialError
@@ -132,9 +134,19 @@ def _template(ctx: Context) -> Template:
     pts, _ = lab_points(ctx, an.file, an.is_3d)
     idx = np.array([*an.yframe, an.front_left, an.front_right, an.rear]) - 1
     try:
-        return anatomy_template(pts[:, idx[:3]], pts[:, idx[3:]])
+        template = anatomy_template(pts[:, idx[:3]], pts[:, idx[3:]])
     except ValueError as exc:
         raise TrialError(an.file, "[anatomy]", str(exc)) from exc
+    spread = landmarks_spread(*template.landmarks[:3])
+    if not spread >= COLLINEAR_RTOL:
+        raise TrialError(
+            an.file,
+            "[anatomy] front_left, front_right, rear",
+            f"the landmarks are (nearly) on one line (rear point {spread:.2g} of their size "
+            f"from the line front_left–front_right, need ≥ {COLLINEAR_RTOL:g}): they define "
+            "no body axes; check the point numbers",
+        )
+    return template
 
 
 def _com(ctx: Context, template: Template) -> tuple[np.ndarray | None, ComFit | None]:
