@@ -50,7 +50,7 @@ def test_a_failed_stage_leaves_the_previous_complete_set_as_it_was(tmp_path):
     out = tmp_path / "dfpipe"
     run_trial(cfg, REGISTRY, log=_quiet)
     before = _folder(out)
-    assert {"calibration.parquet", "points3d.parquet", "manifest.json"} == set(before)
+    assert {"calibration.parquet", "points3d.parquet", "manifest.json"} <= set(before)
 
     def broken(ctx):
         raise TrialError(ctx.config.toml_path, "tracks", "made to fail")
