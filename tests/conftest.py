@@ -102,3 +102,19 @@ def project_dlt(L, X):
     from dfpipe.calibration.dlt import project
 
     return project(L, X)
+
+
+def set_toml_key(toml, section: str, key: str, literal: str) -> None:
+    """Set ``key = literal`` (a TOML literal) in ``[section]`` of a trial.toml, adding the
+    section when absent; an earlier value of the key is replaced."""
+    import re
+
+    text = toml.read_text()
+    head = f"[{section}]\n"
+    if head not in text:
+        text += f"\n{head}"
+    start = text.index(head) + len(head)
+    end = text.find("\n[", start)
+    end = len(text) if end < 0 else end + 1
+    body = re.sub(rf"(?m)^{re.escape(key)} = .*\n?", "", text[start:end])
+    toml.write_text(text[:start] + f"{key} = {literal}\n" + body + text[end:])

@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 
 from dfpipe.pipeline import io as dio
 from dfpipe.pipeline.cli import main
-from tests.conftest import write_dlt_trial
+from tests.conftest import set_toml_key, write_dlt_trial
 
 pytestmark = pytest.mark.slow
 # capsys is read (and so emptied) once per example
@@ -108,23 +108,12 @@ def _check(trial: Path, capsys) -> None:
     assert {p.name for p in out.iterdir()} == listed
 
 
-def _set_value(toml: Path, section: str, key: str, literal: str) -> None:
-    text = toml.read_text()
-    head = f"[{section}]\n"
-    if head not in text:
-        text += f"\n{head}"
-    start = text.index(head) + len(head)
-    lines = text[start:].split("\n")
-    lines = [ln for ln in lines if not ln.startswith(f"{key} = ")]
-    toml.write_text(text[:start] + f"{key} = {literal}\n" + "\n".join(lines))
-
-
 @settings(max_examples=40, suppress_health_check=_CAPSYS)
 @given(key=st.sampled_from(KEYS), value=_values)
 def test_fuzzed_trial_toml_values_never_give_a_traceback(template, tmp_path_factory, capsys,
                                                          key, value):  # fmt: skip
     trial = _fresh(template, tmp_path_factory.getbasetemp() / "fuzz-toml")
-    _set_value(trial / "trial.toml", *key, _toml(value))
+    set_toml_key(trial / "trial.toml", *key, _toml(value))
     _check(trial, capsys)
 
 

@@ -20,24 +20,11 @@ from dfpipe.pipeline.config import load_trial
 from dfpipe.pipeline.errors import TrialError
 from dfpipe.pipeline.pointfiles import read_dlt, read_xypts, read_xypts_header, write_dlt
 from dfpipe.pipeline.synth import make_trial, write_trial
-from tests.conftest import write_dlt_trial
+from tests.conftest import set_toml_key, write_dlt_trial
 
 
 def _folder(out: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(out.iterdir())} if out.exists() else {}
-
-
-def _set(toml: Path, section: str, key: str, value: str) -> None:
-    """Set ``key = value`` in ``[section]`` of a trial.toml (added when absent)."""
-    text = toml.read_text()
-    head = f"[{section}]\n"
-    if head not in text:
-        text += f"\n{head}"
-    start = text.index(head) + len(head)
-    end = text.find("\n[", start)
-    end = len(text) if end < 0 else end + 1
-    body = re.sub(rf"(?m)^{re.escape(key)} = .*\n", "", text[start:end])
-    toml.write_text(text[:start] + f"{key} = {value}\n" + body + text[end:])
 
 
 def _fails(trial: Path, capsys, *needles: str) -> str:
@@ -99,7 +86,7 @@ def synth(synth_inputs, tmp_path) -> Path:
     ],
 )
 def test_defect4_absurd_numbers_are_named(dlt, capsys, section, key, value, needle):
-    _set(dlt / "trial.toml", section, key, value)
+    set_toml_key(dlt / "trial.toml", section, key, value)
     _fails(dlt, capsys, "trial.toml", f"[{section}] {key}", needle)
 
 
@@ -123,12 +110,12 @@ def test_defect4_com_in_yframe_must_be_finite_and_near(tmp_path):
     ],
 )
 def test_defect3_wand_numbers_fail_before_any_stage(synth, capsys, key, value, needle):
-    _set(synth / "trial.toml", "calibration", key, value)
+    set_toml_key(synth / "trial.toml", "calibration", key, value)
     _fails(synth, capsys, "trial.toml", needle)
 
 
 def test_defect3_an_absurd_image_size_is_named(synth, capsys):
-    _set(
+    set_toml_key(
         synth / "trial.toml", "cameras", "image_size", "[[1024, 1024], [1e15, 1024], [1024, 1024]]"
     )
     _fails(synth, capsys, "[cameras] image_size", "camera cam2: sides must be within 1–100000 px")
