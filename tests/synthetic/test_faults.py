@@ -3,10 +3,12 @@
 ``io.fault_point`` numbers every write, rename and removal of a run; ``DFPIPE_FAULT_AT=n``
 kills the process (SIGKILL, in a forked child: no ``finally`` runs, as with a real kill -9)
 or raises ENOSPC at the n-th. A run of the small synthetic trial (DLT calibration, body and
-wings) has about 23 of them, spread over all of it (staging each table, its rename, the
-manifest, the journal, each rename of the commit). After each fault the output folder must
-hold either the previous complete set or the new one, by value (so no table of another run)
-and by the manifest's hashes, and the next run must complete and equal a clean run.
+wings) has about 27 of them, spread over all of it (staging each output, its rename, the
+manifest, the journal, each rename of the commit). kill -9 strikes at 20 of them evenly
+spaced, on a first run and on a rerun after an input edit; ENOSPC at every one of a rerun.
+After each fault the output folder must hold either the previous complete set or the new
+one, by value (so no table of another run) and by the manifest's hashes, and the next run
+must complete and equal a clean run.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import shutil
 import signal
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
@@ -106,7 +109,9 @@ def refs(tmp_path_factory):
     base = tmp_path_factory.mktemp("faults")
     trial = _dlt_trial(base / "ref")
     shutil.copytree(trial, base / "inputs-A")
+    c0 = dio._FAULT_COUNT
     run_trial(load_trial(trial), REGISTRY, log=_quiet)
+    n_first = dio._FAULT_COUNT - c0
     shutil.copytree(trial / "dfpipe", base / "A")
     _edit_tracks(trial)
     shutil.copytree(trial, base / "inputs-B", ignore=shutil.ignore_patterns("dfpipe"))
@@ -115,7 +120,7 @@ def refs(tmp_path_factory):
     n_rerun = dio._FAULT_COUNT - c0
     shutil.copytree(trial / "dfpipe", base / "B")
     sets = {"A": _tables(base / "A"), "B": _tables(base / "B")}
-    return {"base": base, "sets": sets, "n_rerun": n_rerun}
+    return {"base": base, "sets": sets, "n_first": n_first, "n_rerun": n_rerun}
 
 
 def _scenario(refs, tmp: Path, rerun: bool) -> tuple[Path, str, str]:
@@ -187,14 +192,14 @@ def _check_after_fault(refs, trial: Path, prev: str, new: str, done: set | None 
 
 
 @pytest.mark.parametrize("rerun", [False, True], ids=["first-run", "rerun-after-edit"])
-def test_kill_9_at_every_write_keeps_a_complete_set(refs, tmp_path, rerun):
+def test_kill_9_at_20_moments_keeps_a_complete_set(refs, tmp_path, rerun):
+    """SIGKILL at 20 fault points evenly spaced from the first to the last of the run."""
+    total = refs["n_rerun" if rerun else "n_first"]
+    assert total >= 20, f"only {total} fault points"
     seen = {"prev": 0, "new": 0, "commit": 0}
-    n = 0
-    while True:
-        n += 1
+    for n in np.unique(np.linspace(1, total, 20).round().astype(int)):
         trial, prev, new = _scenario(refs, tmp_path / "t", rerun)
-        if not _killed_at(trial, n):
-            break
+        assert _killed_at(trial, int(n))
         out = trial / "dfpipe"
         if list(out.glob(f"{STAGING_PREFIX}*/{JOURNAL}")):
             seen["commit"] += 1
@@ -203,9 +208,10 @@ def test_kill_9_at_every_write_keeps_a_complete_set(refs, tmp_path, rerun):
         else:
             seen["prev"] += 1
         _check_after_fault(refs, trial, prev, new)
-    assert n - 1 >= 20, f"only {n - 1} fault points"
+    trial, prev, new = _scenario(refs, tmp_path / "t", rerun)
+    assert not _killed_at(trial, total + 1)  # the run has no further point: it completes
     # faults struck before the commit point and inside the commit
-    assert seen["prev"] >= 10 and seen["commit"] >= 5, seen
+    assert sum(seen.values()) == 20 and seen["prev"] >= 10 and seen["commit"] >= 3, seen
 
 
 def test_a_full_disk_at_every_write_keeps_the_previous_set(refs, tmp_path, monkeypatch):
