@@ -228,6 +228,9 @@ def _load_manifest(out_dir: Path, registry: Mapping[str, Stage]) -> dict[str, An
         }
         if not isinstance(e.get("key"), str) or not isinstance(e.get("status"), str):
             e["status"] = "unknown"  # not reusable; its outputs are still dfpipe's own
+        warnings = e.get("warnings", [])
+        if not isinstance(warnings, list) or not all(isinstance(w, str) for w in warnings):
+            e["warnings"] = []
         stages.append(e)
     man["stages"] = stages
     return man

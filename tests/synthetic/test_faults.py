@@ -228,3 +228,19 @@ def test_a_full_disk_at_every_write_keeps_the_previous_set(refs, tmp_path, monke
         monkeypatch.delenv("DFPIPE_FAULT_AT")
         _check_after_fault(refs, trial, prev, new, done)
     assert refs["n_rerun"] >= 2 * len(TABLES) + 6  # each table's write and rename, and more
+
+
+def test_a_dfpipe_process_killed_mid_run_keeps_the_previous_set(refs, tmp_path):
+    """The console command itself, SIGKILLed half-way through a rerun (DFPIPE_FAULT_AT)."""
+    import subprocess
+    import sys
+
+    trial, prev, new = _scenario(refs, tmp_path / "t", rerun=True)
+    env = {**os.environ, "DFPIPE_FAULT_AT": str(refs["n_rerun"] // 2), "DFPIPE_FAULT": "kill"}
+    res = subprocess.run(
+        [sys.executable, "-m", "dfpipe.pipeline.cli", "run", str(trial), "--quiet"],
+        env=env, capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert res.returncode == -signal.SIGKILL, res.stderr
+    assert list((trial / "dfpipe").glob(f"{STAGING_PREFIX}*"))  # the dead run's leftovers
+    _check_after_fault(refs, trial, prev, new)

@@ -203,6 +203,10 @@ def test_defect8_an_up_to_date_run_succeeds_in_a_read_only_folder(trial, monkeyp
         lambda m: m["stages"][0]["output_hashes"].update({"calibration.parquet": 7}),
         lambda m: m.update(stages={"calibration": {}}),
         lambda m: m["stages"].append([1, 2]),
+        lambda m: m["stages"][0].update(warnings=7),
+        lambda m: m["stages"][1].update(warnings=[None, {"a": 1}]),
+        lambda m: m.update(stages=None),
+        lambda m: m.clear() or m.update(a=[]),
     ],
 )
 def test_defect9_a_malformed_manifest_counts_as_none(trial, edit, capsys):
