@@ -24,7 +24,7 @@ from dfpipe.pipeline.cli import main
 from dfpipe.pipeline.synth import make_trial
 
 W = H = 1024
-FAR = (-400.0, 2500.0)  # where the "unsure" DeepLabCut predictions are placed
+FAR = (-400.0, 1900.0)  # within the image-bounds check (±1 image), yet far from any marker; where the "unsure" DeepLabCut predictions are placed
 
 
 @pytest.fixture(scope="module")
