@@ -4,6 +4,7 @@
     dfpipe validate TRIAL
     dfpipe export-dlt TRIAL FILE [--out DIR]
     dfpipe report TRIAL [--out DIR]
+    dfpipe overlay TRIAL --camera NAME --video FILE [--frames a:b] --out FILE
     dfpipe synth OUT [--preset small-arena|large-arena] [--seed N] [...]
     dfpipe bench angular-velocity [--repeats 500] [--seed N] [--out DIR]
 
@@ -142,6 +143,22 @@ def _cmd_report(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_overlay(args: argparse.Namespace) -> int:
+    from .report.overlay import write_overlay
+
+    path, n = write_overlay(
+        args.trial,
+        args.camera,
+        args.video,
+        args.out,
+        frames=args.frames,
+        video_start=args.video_start,
+        out_dir=args.tables,
+    )
+    print(f"overlay of {args.camera}: {n} frames → {path}")
+    return 0
+
+
 def _cmd_synth(args: argparse.Namespace) -> int:
     from .synth import make_trial, write_trial
 
@@ -234,6 +251,27 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("target", help="the trial folder (holds trial.toml), or its output folder")
     q.add_argument("--out", help="the trial's output folder, if not TRIAL/dfpipe")
     q.set_defaults(func=_cmd_report)
+
+    o = sub.add_parser(
+        "overlay",
+        help="draw digitised and reprojected markers on a camera's video",
+        description="Draw each marker's digitised 2D point (green ring) and its 3D point "
+        "reprojected through calibration.parquet, distortion included (magenta cross), on the "
+        "frames of one camera's video or folder of images, and write a video (.avi MJPG, "
+        ".mp4 mp4v, .mkv lossless FFV1) or PNG frames (for a folder).",
+    )
+    o.add_argument("trial", help="the trial folder (holds trial.toml), already run")
+    o.add_argument("--camera", required=True, help="camera name from [cameras] names")
+    o.add_argument("--video", required=True, help="the camera's video file or image folder")
+    o.add_argument("--out", required=True, help="video file, or folder for PNG frames")
+    o.add_argument("--frames", help="a:b trial frame numbers, inclusive (default: all)")
+    o.add_argument(
+        "--video-start",
+        type=int,
+        help="trial frame number of the video's first image (default: [trial] first_frame)",
+    )
+    o.add_argument("--tables", help="the trial's output folder, if not TRIAL/dfpipe")
+    o.set_defaults(func=_cmd_overlay)
 
     s = sub.add_parser(
         "synth",
