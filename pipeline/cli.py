@@ -138,7 +138,13 @@ def _cmd_export_dlt(args: argparse.Namespace) -> int:
 
 def _cmd_report(args: argparse.Namespace) -> int:
     from .report import write_trial_report
+    from .report.dataset import is_dataset, write_dataset_report
 
+    if is_dataset(args.target):
+        if args.out:
+            raise TrialError(None, "--out", "a dataset's page is written into the dataset")
+        print(f"dataset report → {write_dataset_report(args.target)}")
+        return 0
     print(f"report → {write_trial_report(args.target, args.out)}")
     return 0
 
@@ -248,7 +254,11 @@ def build_parser() -> argparse.ArgumentParser:
         "the reprojection errors, residuals and gaps, rigid distances, flight path, body and "
         "wing angles and stroke planes. Needs matplotlib: pip install 'dfpipe[report]'.",
     )
-    q.add_argument("target", help="the trial folder (holds trial.toml), or its output folder")
+    q.add_argument(
+        "target",
+        help="the trial folder (holds trial.toml), its output folder, or a dataset "
+        "(holds trials.parquet: one page for all its trials)",
+    )
     q.add_argument("--out", help="the trial's output folder, if not TRIAL/dfpipe")
     q.set_defaults(func=_cmd_report)
 

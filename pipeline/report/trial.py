@@ -871,7 +871,7 @@ table{border-collapse:collapse;font-size:12.5px;margin:6px 0}
 td,th{border:1px solid #ddd;padding:2px 8px;text-align:right}th{background:#f3f3f3}
 td:first-child,th:first-child{text-align:left}
 .note{color:#555;font-size:12.5px;margin:2px 0 6px}
-.error{color:#a00;font-weight:600}.failed td{background:#fde8e8}
+.error{color:#a00;font-weight:600}td.error{text-align:left}.failed td{background:#fde8e8}
 ul.warnings{font-size:12.5px;margin:2px 0;padding-left:20px}
 .count{font-weight:600;color:#a45a00}
 nav{font-size:12.5px;margin:6px 0}nav a{margin-right:10px}
