@@ -360,8 +360,8 @@ def _sec_wand(T: TrialTables, P: _Page) -> None:
         f"All {L.size} wand frames with both ends in ≥ 2 cameras, triangulated with the final "
         f"calibration: mean {np.mean(L):.4f} {T.unit}, std {np.std(L):.4f} {T.unit}, "
         f"score 100·std/mean = {score:.3f} %. The calibration's own score "
-        f"({_fmt(summ.get('wand_score_pct'))} %) leaves out its "
-        f"{summ.get('wand_frames_rejected', 0)} rejected frames."
+        f"({_fmt(summ.get('wand_score_pct'))} %) is over the frames it kept "
+        f"({summ.get('wand_frames_rejected', 0)} rejected as outliers)."
     )
     P.section("wand", title, body)
 
@@ -702,7 +702,17 @@ def _sec_wings(T: TrialTables, P: _Page) -> None:
                     continue
                 y = s[c].to_numpy(dtype=float)
                 keep = D.decimate_index(y)
-                a.plot(s["time_s"].to_numpy()[keep], y[keep], lw=0.8, color=F.COLORS[k], label=st)
+                # Inner drawn widest and palest, outer thinnest: where the stations agree
+                # (a stiff wing) every one still shows.
+                wide = len(stations) > 1
+                a.plot(
+                    s["time_s"].to_numpy()[keep],
+                    y[keep],
+                    lw=max(2.8 - 1.0 * k, 0.7) if wide else 0.9,
+                    alpha=min(0.35 + 0.3 * k, 1.0) if wide else 1.0,
+                    color=F.COLORS[k],
+                    label=st,
+                )
                 data.setdefault(f"{wing}/{st}", {"time_s": _series(s["time_s"].to_numpy()[keep])})[
                     c
                 ] = _series(y[keep])
@@ -809,7 +819,14 @@ def _sec_wingbeats(T: TrialTables, P: _Page) -> None:
         )
         return
     w = T.get("wings")
-    pa_ = phase_average(w, wb)
+    try:
+        pa_ = phase_average(w, wb)
+    except (ValueError, KeyError) as exc:  # tables the analysis cannot pair up
+        P.section("wingbeats", title, _note(f"phase_average failed: {_esc(exc)}"))
+        return
+    if pa_.empty:
+        P.section("wingbeats", title, _note("no complete wingbeat to average"))
+        return
     cols = [c[: -len("_mean")] for c in pa_.columns if c.endswith("_mean")]
     wings = [x for x in D.WINGS if x in set(pa_["wing"])]
     fig, ax = F.figure(len(wings), len(cols), 12, 2.0 * len(wings) + 0.6, sharex=True, wspace=0.22)
@@ -823,6 +840,9 @@ def _sec_wingbeats(T: TrialTables, P: _Page) -> None:
                 o = np.argsort(x, kind="stable")
                 m, sd = s[f"{c}_mean"].to_numpy()[o], s[f"{c}_sd"].to_numpy()[o]
                 a.plot(x[o], m, color=F.COLORS[k], lw=0.9, label=st)
+                P.data.setdefault("wingbeats", {}).setdefault(f"{wing}/{st}", {"x": _series(x[o])})[
+                    f"{c}_mean"
+                ] = _series(m)
                 a.fill_between(x[o], m - sd, m + sd, color=F.COLORS[k], alpha=0.15, lw=0)
             if i == 0:
                 a.set_title(f"{c} (mean ± sd)", fontsize=9)
