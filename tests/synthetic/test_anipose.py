@@ -20,6 +20,7 @@ from dfpipe.pipeline.config import load_trial
 from dfpipe.pipeline.errors import TrialError
 from dfpipe.pipeline.pointfiles import write_xypts
 from dfpipe.pipeline.synth import make_trial
+from tests.conftest import write_dlt_trial
 from tests.synthetic.test_profile import LENSES, _opencv_pixels, _volume_points
 
 
@@ -50,26 +51,17 @@ def _anipose_toml(s, order=(2, 0, 1)) -> str:
 
 
 def _trial(tmp_path, s, origin: str) -> None:
-    (tmp_path / "calibration").mkdir()
-    (tmp_path / "calibration" / "calibration.toml").write_text(_anipose_toml(s))
-    sizes = ", ".join(f"[{c.width}, {c.height}]" for c in s.cameras)
-    (tmp_path / "trial.toml").write_text(
-        f"""[trial]
-fps = 1000
-units = "mm"
-
-[cameras]
-names = ["cam1", "cam2", "cam3"]
-origin = "{origin}"
-image_size = [{sizes}]
-
-[calibration]
-anipose = "calibration/calibration.toml"
-
-[tracks]
-file = "tracks_xypts.csv"
-"""
+    """The small DLT trial of conftest with the anipose file as its calibration."""
+    write_dlt_trial(tmp_path, origin=origin)
+    assert all((c.width, c.height) == (1024, 1024) for c in s.cameras)  # its image_size
+    toml = tmp_path / "trial.toml"
+    toml.write_text(
+        toml.read_text().replace(
+            'dlt = "calibration/dlt_coefs.csv"', 'anipose = "calibration/calibration.toml"'
+        )
     )
+    (tmp_path / "calibration" / "dlt_coefs.csv").unlink()
+    (tmp_path / "calibration" / "calibration.toml").write_text(_anipose_toml(s))
 
 
 @pytest.mark.parametrize("origin", ["top-left", "bottom-left"])
