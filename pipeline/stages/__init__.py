@@ -8,10 +8,11 @@ A new stage is one module with its ``STAGE``, added to ``REGISTRY`` below in run
 from __future__ import annotations
 
 from ..runner import Stage
-from . import body, calibration, triangulation, wings
+from . import body, calibration, triangulation, wingbeats, wings
 
 REGISTRY: dict[str, Stage] = {
-    s.name: s for s in (calibration.STAGE, triangulation.STAGE, body.STAGE, wings.STAGE)
+    s.name: s
+    for s in (calibration.STAGE, triangulation.STAGE, body.STAGE, wings.STAGE, wingbeats.STAGE)
 }
 
 __all__ = ["REGISTRY"]
