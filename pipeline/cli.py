@@ -179,6 +179,9 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         overrides[key] = args.noise
     if args.motion is not None:
         overrides["motion"] = args.motion
+    overrides["pitch_asymmetry_deg"] = args.pitch_asymmetry
+    overrides["pitch_asymmetry_spread_deg"] = args.asymmetry_spread
+    overrides["roll_rate_per_asymmetry"] = args.roll_per_asymmetry
     synth = make_trial(preset=args.preset, seed=args.seed, **overrides)
     trial_dir, truth_dir = write_trial(synth, out)
     print(f"synthetic {args.preset} trial (seed {args.seed}) → {trial_dir}; truth → {truth_dir}")
@@ -306,6 +309,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument(
         "--motion", choices=["cruise-turn", "immelmann"], help="body motion (default: cruise-turn)"
+    )
+    s.add_argument(
+        "--pitch-asymmetry", type=float, help="left − right mean wing pitch, deg (default 0)"
+    )
+    s.add_argument(
+        "--asymmetry-spread",
+        type=float,
+        help="draw the pitch asymmetry per seed, uniform in ± this many deg",
+    )
+    s.add_argument(
+        "--roll-per-asymmetry",
+        type=float,
+        help="the body rolls at this × the pitch asymmetry, rad/s per deg (default 0)",
     )
     s.add_argument("--force", action="store_true", help="overwrite a non-empty OUT")
     s.set_defaults(func=_cmd_synth)

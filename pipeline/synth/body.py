@@ -42,7 +42,8 @@ _GL_NODES, _GL_WEIGHTS = np.polynomial.legendre.leggauss(40)
 
 @dataclass(frozen=True)
 class Profile:
-    """a(t) = a0 + ramp·ramp(t/T) + bump·bump(t/T) + osc·sin(w t + phase); rad (or mm)."""
+    """a(t) = a0 + rate·t + ramp·ramp(t/T) + bump·bump(t/T) + osc·sin(w t + phase); rad (or
+    mm), rate per s."""
 
     a0: float
     ramp: float = 0.0
@@ -50,13 +51,15 @@ class Profile:
     osc: float = 0.0
     w: float = 0.0
     phase: float = 0.0
+    rate: float = 0.0
 
     def smooth(self, t: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The manoeuvre part without the oscillation: value, d/dt, d²/dt² (each (...))."""
         s = np.asarray(t, dtype=float) / T
         c, si = np.cos(2 * np.pi * s), np.sin(2 * np.pi * s)
         v = self.a0 + self.ramp * (s - si / (2 * np.pi)) + self.bump * (1 - c) / 2
-        d1 = (self.ramp * (1 - c) + self.bump * np.pi * si) / T
+        v = v + self.rate * s * T
+        d1 = (self.ramp * (1 - c) + self.bump * np.pi * si) / T + self.rate
         d2 = (self.ramp * 2 * np.pi * si + self.bump * 2 * np.pi**2 * c) / T**2
         return v, d1, d2
 
@@ -116,12 +119,18 @@ def _profiles(p: Preset, rng: np.random.Generator) -> tuple[list[Profile], Profi
     turn = rng.choice([-1.0, 1.0])
     osc_phase = rng.uniform(0, 2 * np.pi)
     pitch_osc = rad(p.body_pitch_osc_deg)
+    roll_rate = p.roll_rate_per_asymmetry * p.pitch_asymmetry_deg  # rad/s (0 by default)
     if p.motion == "cruise-turn":
         yaw = Profile(yaw0, ramp=turn * rad(p.yaw_turn_deg))
         pitch = Profile(rad(p.pitch_deg), bump=rad(4.0), osc=pitch_osc, w=w, phase=osc_phase)
         # Banked into the turn: a left turn (yaw increasing) lowers the left wing, roll < 0.
         roll = Profile(
-            0.0, bump=-turn * rad(p.bank_deg), osc=0.25 * pitch_osc, w=w, phase=osc_phase + 1.0
+            0.0,
+            bump=-turn * rad(p.bank_deg),
+            osc=0.25 * pitch_osc,
+            w=w,
+            phase=osc_phase + 1.0,
+            rate=roll_rate,
         )
         climb = Profile(0.0)
     else:  # immelmann
@@ -137,6 +146,7 @@ def _profiles(p: Preset, rng: np.random.Generator) -> tuple[list[Profile], Profi
             osc=0.25 * pitch_osc,
             w=w,
             phase=osc_phase + 1.0,
+            rate=roll_rate,
         )
         climb = Profile(0.0, ramp=loop)  # the path turns up and over with the body
     params = {

@@ -11,6 +11,7 @@ so e.g. the wand does not change when only n_frames does.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -32,7 +33,8 @@ from .wings import ROLES, STATIONS, WINGS, WingMotion, wing_motion
 
 __all__ = ["PointFile", "SynthTrial", "make_trial"]
 
-_STREAMS = ("body", "wings", "occlusion", "noise", "wand", "anatomy", "hangs")
+# Append new streams at the end: the earlier ones (and so existing trials) stay the same.
+_STREAMS = ("body", "wings", "occlusion", "noise", "wand", "anatomy", "hangs", "asymmetry")
 
 
 @dataclass(frozen=True)
@@ -129,8 +131,8 @@ def make_trial(preset: str | Preset = "small-arena", seed: int = 0, **overrides)
     preset : a name in ``PRESETS`` or a ``Preset``; seed : for ``numpy.random.default_rng``
     (same seed and overrides → identical trial); overrides : any ``Preset`` field (see
     ``apply_overrides``), e.g. n_frames, noise_px, noise_mm, occlusion, deviation_deg,
-    motion, origin, wingbeat_hz, fps, pitch_asymmetry_deg, distortion_k1, n_wand_frames,
-    wand_outlier_frames, calibration.
+    motion, origin, wingbeat_hz, fps, pitch_asymmetry_deg, pitch_asymmetry_spread_deg,
+    roll_rate_per_asymmetry, distortion_k1, n_wand_frames, wand_outlier_frames, calibration.
     """
     if isinstance(preset, str):
         if preset not in PRESETS:
@@ -138,6 +140,11 @@ def make_trial(preset: str | Preset = "small-arena", seed: int = 0, **overrides)
         preset = PRESETS[preset]
     p = apply_overrides(preset, overrides)
     rng = dict(zip(_STREAMS, np.random.default_rng(seed).spawn(len(_STREAMS)), strict=True))
+    if p.pitch_asymmetry_spread_deg > 0:  # drawn per trial: a season of asymmetric flights
+        spread = p.pitch_asymmetry_spread_deg
+        p = dataclasses.replace(
+            p, pitch_asymmetry_deg=float(rng["asymmetry"].uniform(-spread, spread))
+        )
 
     k = np.arange(p.n_frames)
     t = k / p.fps

@@ -175,6 +175,11 @@ class Preset:
     occlusion: fraction of frames a wing marker misses per camera (body markers a third).
     deviation_deg: wing deviation amplitude (0: the pitching axis stays in the stroke plane).
     motion: "cruise-turn" or "immelmann" (see body.py).
+    pitch_asymmetry_deg: left − right mean wing pitch (both half-strokes), deg; with
+    pitch_asymmetry_spread_deg > 0 it is instead drawn per trial (per seed), uniform in
+    ± that. roll_rate_per_asymmetry: the body rolls at this × the asymmetry (rad/s per deg),
+    a constant rate added to the roll angle (so ω_x gains it exactly when the yaw is
+    steady: ω_x = roll rate − yaw rate · sin pitch), as a lab would model Fig. 5.6.
     origin: the trial's pixel origin. distortion_k1: radial k1 of every camera (OpenCV model).
     calibration: "wand" (wand + axes + plumb line files) or "dlt" (the true coefficients).
     speed: flight speed (mm/s); max_path: the path is shortened to at most this (mm) by
@@ -203,6 +208,8 @@ class Preset:
     motion: str = "cruise-turn"
     origin: str = "bottom-left"
     pitch_asymmetry_deg: float = 0.0
+    pitch_asymmetry_spread_deg: float = 0.0
+    roll_rate_per_asymmetry: float = 0.0
     distortion_k1: float = 0.0
     n_wand_frames: int = 300
     wand_outlier_frames: int = 0
@@ -311,6 +318,7 @@ def _validate(p: Preset) -> None:
     need(p.noise_mm >= 0, "noise_mm", "≥ 0")
     need(0 <= p.occlusion <= 0.8, "occlusion", "a rate in [0, 0.8] or a bool")
     need(p.deviation_deg >= 0, "deviation_deg", "≥ 0")
+    need(p.pitch_asymmetry_spread_deg >= 0, "pitch_asymmetry_spread_deg", "≥ 0")
     need(p.motion in MOTIONS, "motion", f"one of {MOTIONS}")
     need(p.origin in ORIGINS, "origin", f"one of {ORIGINS}")
     need(p.calibration in CALIBRATIONS, "calibration", f"one of {CALIBRATIONS}")

@@ -407,6 +407,11 @@ def truth_json(s: SynthTrial) -> dict[str, Any]:
         ],
         "params": s.params,
     }
+    if p.pitch_asymmetry_spread_deg or p.roll_rate_per_asymmetry:
+        # Only when used, so that the files of existing trials stay as they were.
+        doc["pitch_asymmetry_spread_deg"] = p.pitch_asymmetry_spread_deg
+        doc["roll_rate_per_asymmetry"] = p.roll_rate_per_asymmetry
+        doc["roll_rate_from_asymmetry_rad_s"] = p.roll_rate_per_asymmetry * p.pitch_asymmetry_deg
     if p.is_2d:
         doc["axis_points"] = _vec(s.axes.xyz[0])
         doc["plumb"] = _vec(s.plumb.xyz[0])

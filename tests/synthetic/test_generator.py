@@ -633,3 +633,30 @@ def test_write_trial_refuses_to_replace_a_foreign_folder(tmp_path):
     with pytest.raises(FileExistsError, match=r"not a synthetic trial folder"):
         write_trial(make_trial(n_frames=10, n_wand_frames=40), tmp_path / "t")
     assert (tmp_path / "t" / "notes.txt").read_text() == "mine"
+
+
+def test_roll_rate_follows_the_pitch_asymmetry(tmp_path):
+    """roll_rate_per_asymmetry: with a steady yaw, the body's ω_x gains exactly slope ×
+    asymmetry (the Euler roll rate's new constant term); the wings carry the asymmetry."""
+    base = dict(n_frames=200, yaw_turn_deg=0.0, occlusion=False, noise_px=0.0)
+    flat = make_trial(seed=4, **base)
+    s = make_trial(seed=4, pitch_asymmetry_deg=8.0, roll_rate_per_asymmetry=0.25, **base)
+    np.testing.assert_allclose(s.body.omega[:, 0] - flat.body.omega[:, 0], 2.0, atol=1e-9)
+    lf, rf = s.wings["LF"].angles[:, 2], s.wings["RF"].angles[:, 2]
+    np.testing.assert_allclose(np.degrees(lf - rf), 8.0, atol=1e-9)
+    _, truth = write_trial(s, tmp_path / "t")
+    doc = json.loads((truth / "truth.json").read_text())
+    assert doc["roll_rate_from_asymmetry_rad_s"] == pytest.approx(2.0)
+
+
+def test_pitch_asymmetry_drawn_per_trial():
+    """pitch_asymmetry_spread_deg draws the asymmetry per seed, within ± the spread; other
+    random streams (and so the rest of the trial) do not change."""
+    drawn = [
+        make_trial(seed=k, n_frames=50, pitch_asymmetry_spread_deg=10.0).preset.pitch_asymmetry_deg
+        for k in range(6)
+    ]
+    assert len(set(drawn)) == 6 and all(abs(a) <= 10.0 for a in drawn)
+    a = make_trial(seed=2, n_frames=50, pitch_asymmetry_spread_deg=10.0)
+    b = make_trial(seed=2, n_frames=50)
+    np.testing.assert_array_equal(a.body.R_LB, b.body.R_LB)
