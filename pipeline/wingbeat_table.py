@@ -88,25 +88,48 @@ def _prune(t: np.ndarray, v: np.ndarray, seg: np.ndarray, min_dt: float, min_swe
     return keep
 
 
-def _vertex(
-    t: np.ndarray, y: np.ndarray, t0: float, half: float, w: float, is_max: bool
-) -> tuple[float, float]:
-    """The extreme near t0 → (time s, φw deg): of the least-squares sinusoid a + b cos w(t −
-    t0) + c sin w(t − t0) fitted to the finite (t, y) within ± half s of t0; (t0, NaN) when
-    fewer than 5 samples or the extreme leaves the window. A sinusoid rather than a
-    quadratic: exact for a sinusoidal stroke at any sampling, so a few samples per wingbeat
-    (motion capture at 200 fps) still serve."""
-    sel = (np.abs(t - t0) <= half) & np.isfinite(y)
-    if sel.sum() < 5 or not np.isfinite(w):
-        return t0, np.nan
-    u = w * (t[sel] - t0)
-    A = np.column_stack([np.ones_like(u), np.cos(u), np.sin(u)])
-    (a, b, c), *_ = np.linalg.lstsq(A, y[sel], rcond=None)
-    sign = 1.0 if is_max else -1.0
-    shift = np.arctan2(sign * c, sign * b) / w
-    if abs(shift) > half:
-        return t0, np.nan
-    return t0 + float(shift), float(a + sign * np.hypot(b, c))
+def _vertices(
+    times: np.ndarray,
+    y: np.ndarray,
+    t0: np.ndarray,
+    half: float,
+    w: np.ndarray,
+    is_max: np.ndarray,
+    fps: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The extremes near t0 (R,) → (times s, φw deg), each (R,): of the least-squares
+    sinusoid a + b cos w(t − t0) + c sin w(t − t0) fitted to the finite (t, y) within ± half
+    s of t0, at w (R,) rad/s; (t0, NaN) where fewer than 5 samples, or the extreme leaves the
+    window. A sinusoid rather than a quadratic: exact for a sinusoidal stroke at any
+    sampling, so a few samples per wingbeat (motion capture at 200 fps) still serve. All
+    reversals at once: the 3 × 3 normal equations of each, solved as one batch."""
+    R, F = len(t0), len(y)
+    t_out, v_out = t0.astype(float).copy(), np.full(R, np.nan)
+    if R == 0:
+        return t_out, v_out
+    k = int(np.ceil(half * fps)) + 1
+    idx = np.round(t0 * fps).astype(int)[:, None] + np.arange(-k, k + 1)  # (R, K)
+    inside = (idx >= 0) & (idx < F)
+    idx = np.clip(idx, 0, F - 1)
+    dt = times[idx] - t0[:, None]
+    yy = y[idx]
+    sel = inside & np.isfinite(yy) & (np.abs(dt) <= half)
+    good = (sel.sum(axis=1) >= 5) & np.isfinite(w)
+    if not good.any():
+        return t_out, v_out
+    u = np.where(np.isfinite(w), w, 0.0)[:, None] * dt
+    A = np.stack([np.ones_like(u), np.cos(u), np.sin(u)], axis=-1) * sel[..., None]  # (R, K, 3)
+    M = np.einsum("rki,rkj->rij", A[good], A[good])
+    b = np.einsum("rki,rk->ri", A[good], np.where(sel, yy, 0.0)[good])
+    coef = np.einsum("rij,rj->ri", np.linalg.pinv(M), b)  # pinv: a degenerate window → 0s
+    a, bc, cs = coef.T
+    sign = np.where(is_max[good], 1.0, -1.0)
+    shift = np.arctan2(sign * cs, sign * bc) / w[good]
+    ok = np.abs(shift) <= half
+    gi = np.flatnonzero(good)
+    t_out[gi[ok]] += shift[ok]
+    v_out[gi[ok]] = (a + sign * np.hypot(bc, cs))[ok]
+    return t_out, v_out
 
 
 def find_reversals(
@@ -178,16 +201,11 @@ def find_reversals(
     if len(t) > 1:
         near = np.nanmean(np.stack([np.r_[np.nan, dt], np.r_[dt, np.nan]]), axis=0)
     w = np.pi / near
-    fits = [
-        _vertex(times, stroke, ti, half, wi, mx) for ti, wi, mx in zip(t, w, is_max, strict=True)
-    ]
+    t1, v1 = _vertices(times, stroke, t, half, w, is_max, fps)
     # Refit once centred on the first fit's extreme (a centred window is least biased).
-    fits = [
-        _vertex(times, stroke, tf, half, wi, mx) if np.isfinite(v) else (tf, v)
-        for (tf, v), wi, mx in zip(fits, w, is_max, strict=True)
-    ]
-    t_fit = np.array([f[0] for f in fits], dtype=float).reshape(-1)
-    value = np.array([f[1] for f in fits], dtype=float).reshape(-1)
+    t2, v2 = _vertices(times, stroke, t1, half, w, is_max, fps)
+    first = np.isfinite(v1)
+    t_fit, value = np.where(first, t2, t1), np.where(first, v2, np.nan)
     # The fitted time replaces the rate's zero only when it stays between its neighbours.
     order_ok = np.all(np.diff(t_fit) > 0) if len(t_fit) > 1 else True
     return Reversals(t_fit if order_ok else t, value, is_max, seg)
