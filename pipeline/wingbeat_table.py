@@ -232,14 +232,32 @@ def range_mean(times: np.ndarray, y: np.ndarray, a: np.ndarray, b: np.ndarray) -
 
 
 def range_extent(y: np.ndarray, i: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(max − min, mean) of the finite y[i:j] per interval; NaN where none is finite."""
-    amp = np.full(len(i), np.nan)
-    mean = np.full(len(i), np.nan)
-    for k, (a, b) in enumerate(zip(i, j, strict=True)):  # one loop per wingbeat, not frame
-        s = y[a:b]
-        s = s[np.isfinite(s)]
-        if s.size:
-            amp[k], mean[k] = s.max() - s.min(), s.mean()
+    """(max − min, mean) of the finite y[i:j] per interval; NaN where none is finite.
+
+    Intervals in time order and not overlapping (a series' wingbeats) are reduced at once
+    (``reduceat`` over the interleaved bounds); any others one by one."""
+    i, j = np.asarray(i, dtype=int), np.asarray(j, dtype=int)
+    amp, mean = np.full(len(i), np.nan), np.full(len(i), np.nan)
+    if not len(i):
+        return amp, mean
+    bounds = np.ravel(np.column_stack([i, j]))
+    if np.all(j > i) and np.all(np.diff(bounds) >= 0):
+        ypad = np.append(y, np.nan)  # a bound may be len(y)
+        with np.errstate(invalid="ignore"):
+            hi = np.fmax.reduceat(ypad, bounds)[::2]
+            lo = np.fmin.reduceat(ypad, bounds)[::2]
+        amp = hi - lo
+        ok = np.isfinite(y)
+        cs = np.concatenate([[0.0], np.cumsum(np.where(ok, y, 0.0))])
+        cn = np.concatenate([[0], np.cumsum(ok)])
+        n = cn[j] - cn[i]
+        mean = np.where(n > 0, (cs[j] - cs[i]) / np.maximum(n, 1), np.nan)
+        return amp, mean
+    for k, (a, b) in enumerate(zip(i, j, strict=True)):
+        seg = y[a:b]
+        seg = seg[np.isfinite(seg)]
+        if seg.size:
+            amp[k], mean[k] = seg.max() - seg.min(), seg.mean()
     return amp, mean
 
 

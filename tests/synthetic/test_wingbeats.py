@@ -22,7 +22,7 @@ from dfpipe.pipeline.runner import run_trial
 from dfpipe.pipeline.stages import REGISTRY
 from dfpipe.pipeline.stages.wingbeats import COLUMNS, phase_deg
 from dfpipe.pipeline.synth import make_trial, write_trial
-from dfpipe.pipeline.wingbeat_table import find_reversals, longest_gap
+from dfpipe.pipeline.wingbeat_table import find_reversals, longest_gap, range_extent
 
 
 def _truth_series(g: pd.DataFrame, fps: float) -> pd.DataFrame:
@@ -211,3 +211,27 @@ def test_reversals_ignore_noise_wiggles():
     assert np.abs(rev.t - true_t).max() < 2 / fps
     assert np.all(rev.is_max == (np.arange(len(true_t)) % 2 == 1))
     assert np.abs(np.abs(rev.value) - 38).max() < 1.0
+
+
+def test_interval_reductions_match_a_loop():
+    rng = np.random.default_rng(2)
+    y = rng.normal(size=1000)
+    y[rng.random(1000) < 0.2] = np.nan
+    y[100:160] = np.nan
+    i = np.array([0, 50, 100, 120, 300, 900])
+    j = np.array([50, 100, 120, 300, 900, 1000])
+    for lo, hi in ((i, j), (i[::-1], j[::-1])):  # in order (reduceat) and not (loop)
+        amp, mean = range_extent(y, lo, hi)
+        for k, (a, b) in enumerate(zip(lo, hi, strict=True)):
+            s = y[a:b][np.isfinite(y[a:b])]
+            want = (s.max() - s.min(), s.mean()) if s.size else (np.nan, np.nan)
+            np.testing.assert_allclose([amp[k], mean[k]], want, rtol=1e-12)
+    missing = ~np.isfinite(y)
+    gaps = longest_gap(missing, i, j)
+    for k, (a, b) in enumerate(zip(i, j, strict=True)):
+        run = best = 0
+        for m in missing[a:b]:
+            run = run + 1 if m else 0
+            best = max(best, run)
+        assert gaps[k] == best
+    assert gaps[2] == 20  # the 100–160 gap, cut at the interval's end
