@@ -1,0 +1,197 @@
+"""phase_average, asymmetry and regress: DataFrames in, DataFrames (or a Regression) out.
+
+Angles deg, rates rad/s, as in the tables they read (wings.parquet, wingbeats.parquet).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+from scipy.interpolate import CubicSpline
+
+__all__ = ["PAIRS", "Regression", "asymmetry", "phase_average", "regress"]
+
+PAIRS = {"fore": ("LF", "RF"), "hind": ("LH", "RH")}
+_MIN_SAMPLES = 4  # a half-stroke with fewer finite samples is left out of the average
+
+
+def _trials(df: pd.DataFrame) -> pd.Series:
+    return df["trial"].astype(str) if "trial" in df.columns else pd.Series("", index=df.index)
+
+
+def phase_average(
+    wings: pd.DataFrame,
+    wingbeats: pd.DataFrame,
+    n: int = 50,
+    columns: Sequence[str] = ("stroke_deg", "deviation_deg", "pitch_deg"),
+) -> pd.DataFrame:
+    """Ensemble mean and SD over half-strokes, on an n-point phase grid (thesis Fig. 4.20).
+
+    Each half-stroke of every wingbeat (downstroke: t_start to t_start + downstroke_fraction
+    × period; upstroke: from there to t_start + period) is resampled at phase
+    0, 1/(n−1), …, 1 by the cubic spline through its finite samples (half-strokes with
+    fewer than 4 are left out), then averaged per wing × station × half over wingbeats and
+    trials. wings : wings.parquet rows (frame × wing × station, time_s); wingbeats :
+    wingbeats.parquet rows; both may hold many trials (``trial`` column).
+
+    Returns a long table: wing, station, half ("down" | "up"), phase (0–1), <col>_mean,
+    <col>_sd (ddof 1; NaN for a single half-stroke), n_halfstrokes.
+    """
+    cols = list(columns)
+    grid = np.linspace(0.0, 1.0, n)
+    w = wings.assign(_trial=_trials(wings))
+    b = wingbeats.assign(_trial=_trials(wingbeats))
+    series = {k: g.sort_values("time_s") for k, g in w.groupby(["_trial", "wing", "station"])}
+    curves: dict[tuple[str, str, str], list[np.ndarray]] = {}
+    for key, beats in b.groupby(["_trial", "wing", "station"]):
+        g = series.get(key)
+        if g is None:
+            continue
+        t = g["time_s"].to_numpy(dtype=float)
+        y = g[cols].to_numpy(dtype=float)
+        t0 = beats["t_start_s"].to_numpy(dtype=float)
+        period = beats["period_s"].to_numpy(dtype=float)
+        t1 = t0 + beats["downstroke_fraction"].to_numpy(dtype=float) * period
+        for half, (a, e) in (("down", (t0, t1)), ("up", (t1, t0 + period))):
+            lo, hi = np.searchsorted(t, a, "left"), np.searchsorted(t, e, "right")
+            for i, j, ta, te in zip(lo, hi, a, e, strict=True):  # one spline per half-stroke
+                seg, ys = t[i:j], y[i:j]
+                out = np.full((n, len(cols)), np.nan)
+                for c in range(len(cols)):
+                    ok = np.isfinite(ys[:, c])
+                    if ok.sum() >= _MIN_SAMPLES:
+                        out[:, c] = CubicSpline(seg[ok], ys[ok, c])(ta + grid * (te - ta))
+                if np.isfinite(out).any():
+                    curves.setdefault((key[1], key[2], half), []).append(out)
+    rows = []
+    for (wing, station, half), cs in sorted(curves.items()):
+        arr = np.stack(cs)  # (H, n, C)
+        cnt = np.isfinite(arr).sum(axis=0)
+        total = np.where(np.isfinite(arr), arr, 0.0).sum(axis=0)
+        mean = np.where(cnt > 0, total / np.maximum(cnt, 1), np.nan)
+        dev = np.where(np.isfinite(arr), arr - mean, 0.0)
+        sd = np.where(cnt > 1, np.sqrt((dev**2).sum(axis=0) / np.maximum(cnt - 1, 1)), np.nan)
+        df = pd.DataFrame({"wing": wing, "station": station, "half": half, "phase": grid})
+        for c, name in enumerate(cols):
+            df[f"{name}_mean"] = mean[:, c]
+            df[f"{name}_sd"] = sd[:, c]
+        df["n_halfstrokes"] = len(cs)
+        rows.append(df)
+    if not rows:
+        empty = {"wing": [], "station": [], "half": [], "phase": []}
+        empty |= {f"{c}_{s}": [] for c in cols for s in ("mean", "sd")}
+        return pd.DataFrame({**empty, "n_halfstrokes": []})
+    return pd.concat(rows, ignore_index=True)
+
+
+ASYM_COLUMNS = (
+    "trial", "pair", "station", "wingbeat", "t_start_s", "pitch_down_diff_deg",
+    "pitch_up_diff_deg", "pitch_mean_diff_deg", "stroke_amplitude_diff_deg", "phase_deg",
+    "roll_rate_mean", "pitch_rate_mean", "yaw_rate_mean",
+)  # fmt: skip
+
+
+def asymmetry(wingbeats: pd.DataFrame) -> pd.DataFrame:
+    """Left − right per wingbeat: one row per trial × pair × station × left-wing wingbeat.
+
+    Each left wingbeat is paired with the right wingbeat of the same trial and station
+    whose start is nearest in time, within half a period (else it is left out). Columns:
+    pitch_down_diff_deg, pitch_up_diff_deg, pitch_mean_diff_deg (the mean of the two
+    half-stroke means, left − right), stroke_amplitude_diff_deg, phase_deg (left − right,
+    in (−180°, 180°]), and the body's roll/pitch/yaw_rate_mean over the left wingbeat.
+    """
+    b = wingbeats.assign(trial=_trials(wingbeats))
+    b = b.assign(pitch_mean=(b["pitch_down_deg"] + b["pitch_up_deg"]) / 2)
+    parts = []
+    for pair, (lw, rw) in PAIRS.items():
+        left = b[b["wing"] == lw].sort_values("t_start_s")
+        right = b[b["wing"] == rw].sort_values("t_start_s")
+        if left.empty or right.empty:
+            continue
+        cols = ["trial", "station", "t_start_s", "pitch_down_deg", "pitch_up_deg",
+                "pitch_mean", "stroke_amplitude_deg", "phase_deg"]  # fmt: skip
+        m = pd.merge_asof(
+            left,
+            right[cols].assign(t_right=right["t_start_s"]),
+            on="t_start_s",
+            by=["trial", "station"],
+            direction="nearest",
+            suffixes=("", "_r"),
+        )
+        m = m[(m["t_start_s"] - m["t_right"]).abs() <= m["period_s"] / 2]
+        dphase = m["phase_deg"] - m["phase_deg_r"]
+        parts.append(
+            pd.DataFrame(
+                {
+                    "trial": m["trial"],
+                    "pair": pair,
+                    "station": m["station"],
+                    "wingbeat": m["wingbeat"],
+                    "t_start_s": m["t_start_s"],
+                    "pitch_down_diff_deg": m["pitch_down_deg"] - m["pitch_down_deg_r"],
+                    "pitch_up_diff_deg": m["pitch_up_deg"] - m["pitch_up_deg_r"],
+                    "pitch_mean_diff_deg": m["pitch_mean"] - m["pitch_mean_r"],
+                    "stroke_amplitude_diff_deg": m["stroke_amplitude_deg"]
+                    - m["stroke_amplitude_deg_r"],
+                    "phase_deg": 180.0 - np.mod(180.0 - dphase, 360.0),
+                    "roll_rate_mean": m["roll_rate_mean"],
+                    "pitch_rate_mean": m["pitch_rate_mean"],
+                    "yaw_rate_mean": m["yaw_rate_mean"],
+                }
+            )
+        )
+    if not parts:
+        return pd.DataFrame({c: [] for c in ASYM_COLUMNS})
+    return pd.concat(parts, ignore_index=True)[list(ASYM_COLUMNS)]
+
+
+@dataclass(frozen=True)
+class Regression:
+    """OLS of y on x: slope with its confidence interval (low, high), intercept, Pearson r,
+    the slope's two-sided p, n points used (rows with NaN in x or y are dropped)."""
+
+    slope: float
+    slope_ci: tuple[float, float]
+    intercept: float
+    r: float
+    p: float
+    n: int
+
+
+def regress(
+    df: pd.DataFrame, x: str, y: str, *, alpha: float = 0.05, groups: str | None = None
+) -> Regression:
+    """Ordinary least squares of df[y] on df[x] with an intercept (statsmodels OLS).
+
+    alpha : 1 − the confidence level of slope_ci (0.05: 95 %). groups : a column whose
+    values are clusters (e.g. "trial" when x is constant within a trial): the slope's
+    standard error is then cluster-robust (and the interval uses t with G − 1 degrees of
+    freedom for G groups), as wingbeats of one flight are not independent.
+    Fewer than 3 points (or x constant) give NaN.
+    """
+    import statsmodels.api as sm
+
+    cols = [x, y] + ([groups] if groups else [])
+    d = df[cols].dropna()
+    n = len(d)
+    xv, yv = d[x].to_numpy(dtype=float), d[y].to_numpy(dtype=float)
+    if n < 3 or np.ptp(xv) == 0:
+        nan = float("nan")
+        return Regression(nan, (nan, nan), nan, nan, nan, n)
+    model = sm.OLS(yv, sm.add_constant(xv))
+    if groups and d[groups].nunique() > 1:
+        codes = pd.factorize(d[groups])[0]
+        # t quantiles with G − 1 degrees of freedom: with a few trials the normal ones
+        # would make the interval too narrow.
+        fit = model.fit(cov_type="cluster", cov_kwds={"groups": codes}, use_t=True)
+    else:
+        fit = model.fit()
+    lo, hi = fit.conf_int(alpha)[1]
+    r = float(np.corrcoef(xv, yv)[0, 1]) if np.ptp(yv) > 0 else float("nan")
+    return Regression(
+        float(fit.params[1]), (float(lo), float(hi)), float(fit.params[0]), r,
+        float(fit.pvalues[1]), n,
+    )  # fmt: skip
