@@ -7,6 +7,8 @@
     dfpipe overlay TRIAL --camera NAME --video FILE [--frames a:b] --out FILE
     dfpipe synth OUT [--preset small-arena|large-arena] [--seed N] [...]
     dfpipe bench angular-velocity [--repeats 500] [--seed N] [--out DIR]
+    dfpipe batch TRIALS... --out DATASET [--jobs N] [--dask | --scheduler ADDRESS]
+    dfpipe summarize DATASET
 
 Exit codes: 0 success, 2 bad input (the message names the file and key), 1 other errors.
 """
@@ -188,6 +190,29 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_batch(args: argparse.Namespace) -> int:
+    from .batch import run_batch
+
+    res = run_batch(args.trials, args.out, jobs=args.jobs, dask=args.dask, scheduler=args.scheduler)
+    counts = {s: sum(r["status"] == s for r in res.rows) for s in ("ok", "reused", "failed")}
+    print(
+        f"{len(res.rows)} trials → {res.dataset}: {counts['ok']} ok, {counts['reused']} reused, "
+        f"{counts['failed']} failed"
+    )
+    for r in res.failed:
+        print(f"  failed: {r['trial']} ({r['path']}): {r['error']}")
+    return 1 if res.failed else 0
+
+
+def _cmd_summarize(args: argparse.Namespace) -> int:
+    from .analysis.summary import REGRESSIONS, SUMMARY, format_summary, summarize
+
+    summary, regressions = summarize(args.dataset)
+    print(format_summary(summary, regressions))
+    print(f"→ {Path(args.dataset) / SUMMARY}, {Path(args.dataset) / REGRESSIONS}")
+    return 0
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_bench
 
@@ -339,6 +364,33 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--seed", type=int, default=0, help="random seed of the marker noise")
     b.add_argument("--out", default="bench-out", help="folder for angular_velocity.parquet")
     b.set_defaults(func=_cmd_bench)
+
+    bt = sub.add_parser(
+        "batch",
+        help="run many trials into one dataset",
+        description="Run every trial folder given (or found below a folder) through the stages "
+        "(each into its own TRIAL/dfpipe, reused when up to date) and gather their tables in "
+        "one hive-partitioned Parquet dataset: DATASET/<table>/trial=<name>/part-0.parquet and "
+        "DATASET/trials.parquet. Exit 1 when a trial failed (it is recorded with its error).",
+    )
+    bt.add_argument("trials", nargs="+", help="trial folders, or folders holding trial folders")
+    bt.add_argument("--out", required=True, help="the dataset folder")
+    bt.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    g = bt.add_mutually_exclusive_group()
+    g.add_argument(
+        "--dask", action="store_true", help="run on a Dask LocalCluster of --jobs workers"
+    )
+    g.add_argument("--scheduler", help="address of a running Dask scheduler (tcp://host:port)")
+    bt.set_defaults(func=_cmd_batch)
+
+    sm = sub.add_parser(
+        "summarize",
+        help="per-trial summary and asymmetry regressions of a dataset",
+        description="Print and write DATASET/summary.parquet (one row per trial) and "
+        "DATASET/regressions.parquet (roll rate against left − right mean pitch, per pair).",
+    )
+    sm.add_argument("dataset", help="a folder written by dfpipe batch")
+    sm.set_defaults(func=_cmd_summarize)
     return p
 
 
