@@ -24,7 +24,9 @@ from dfpipe.pipeline.cli import main
 from dfpipe.pipeline.synth import make_trial
 
 W = H = 1024
-FAR = (-400.0, 1900.0)  # within the image-bounds check (±1 image), yet far from any marker; where the "unsure" DeepLabCut predictions are placed
+# where the "unsure" DeepLabCut predictions are placed: far from any marker, yet within the
+# image-bounds check of validation (one image size around the image)
+FAR = (-400.0, 1900.0)
 
 
 @pytest.fixture(scope="module")
