@@ -2,6 +2,7 @@
 
     dfpipe run TRIAL [--out DIR] [--force] [--stages a,b] [--report]
     dfpipe validate TRIAL
+    dfpipe init FOLDER [--fps N] [--force]
     dfpipe export-dlt TRIAL FILE [--out DIR]
     dfpipe report TRIAL [--out DIR]
     dfpipe overlay TRIAL --camera NAME --video FILE [--frames a:b] --out FILE
@@ -98,6 +99,20 @@ def _cmd_validate(args: argparse.Namespace) -> int:
     print(printable(f"{cfg.name}: trial folder is valid"))
     for n in notes:
         print(printable(f"  {n}"))
+    return 0
+
+
+def _cmd_init(args: argparse.Namespace) -> int:
+    from .formats.init import init_trial
+
+    if args.fps is not None and not args.fps > 0:
+        raise TrialError(None, "--fps", f"must be positive, got {args.fps:g}")
+    path, notes, advice = init_trial(args.folder, force=args.force, fps=args.fps)
+    print(f"wrote {path} (validated: dfpipe run accepts it)")
+    for n in notes:
+        print(f"  {n}")
+    for a in advice:
+        print(f"  to do: {a}")
     return 0
 
 
@@ -269,6 +284,19 @@ def build_parser() -> argparse.ArgumentParser:
     )
     v.add_argument("trial", help="the trial folder (holds trial.toml)")
     v.set_defaults(func=_cmd_validate)
+
+    i = sub.add_parser(
+        "init",
+        help="write a trial.toml from the DLTdv, Argus or DeepLabCut files of a folder",
+        description="Find the point files (DLTdv xypts .csv/.tsv, Argus -xypts.csv, "
+        "DeepLabCut .csv/.h5 per camera), DLT coefficients and crop offsets in FOLDER, write "
+        "a commented FOLDER/trial.toml (format, cameras and their order, point names) and "
+        "validate it; say what to add (y-frame and wing roles, fps).",
+    )
+    i.add_argument("folder", help="the folder of a trial's files")
+    i.add_argument("--fps", type=float, help="the cameras' frame rate (else written as 1)")
+    i.add_argument("--force", action="store_true", help="overwrite an existing trial.toml")
+    i.set_defaults(func=_cmd_init)
 
     x = sub.add_parser(
         "export-dlt",

@@ -1,10 +1,8 @@
-"""Files of other tools, written here from their documented layouts, give the same 3D points.
+"""Files of other tools, written from their documented layouts, give the same 3D points.
 
-The writers below follow trial-format.md ("Files of other tools") and the tools' own
-layouts (DLTdv 8's sparseSave: title, "rows cols nnz", then "row col value" per non-zero
-cell in MATLAB's column-major find() order; Argus Clicker: columns <track>_cam_<c>_x/_y
-sorted by name, NaN for missing; DeepLabCut: scorer/bodyparts/coords header rows, top-left
-pixels, a likelihood per prediction), not from dfpipe's readers. One synthetic flight,
+The writers (``formats_writers.py``, test-side) follow trial-format.md ("Files of other
+tools") and the tools' own layouts (DLTdv 8's sparseSave, Argus Clicker, DeepLabCut), not
+dfpipe's readers. One synthetic flight,
 seen through its true cameras given as a DLT, is written in each layout; every layout must
 give the 3D points of the plain DLTdv CSV.
 
@@ -19,135 +17,23 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from dfpipe.calibration.dlt import project
-from dfpipe.pipeline.cli import main
-from dfpipe.pipeline.synth import make_trial
-
-W = H = 1024
-# where the "unsure" DeepLabCut predictions are placed: far from any marker, yet within the
-# image-bounds check of validation (one image size around the image)
-FAR = (-400.0, 1900.0)
+from tests.synthetic.formats_writers import (
+    dlc_frame,
+    flip_dlt,
+    make_flight,
+    run,
+    to_top,
+    trial,
+    write_argus,
+    write_dlc,
+    write_dltdv_csv,
+    write_dltdv_tsv,
+)
 
 
 @pytest.fixture(scope="module")
 def flight():
-    """(names, L (C, 11) bottom-left, uv (F, P, C, 2) bottom-left px with NaN, xyz truth)."""
-    s = make_trial("small-arena", seed=3, n_frames=40)
-    L = s.dlt  # the preset's origin, bottom-left
-    assert s.preset.origin == "bottom-left"
-    xyz = s.tracks.xyz
-    uv = project(L, xyz)  # (F, P, C, 2)
-    uv = np.where(s.tracks.seen[..., None], uv, np.nan)
-    return list(s.marker_names), L, uv, xyz
-
-
-# ---- writers (test-side, from the layouts above) ---------------------------------------
-
-
-def _num(x: float) -> str:
-    return "NaN" if x != x else repr(float(x))
-
-
-def write_dltdv_csv(path, uv, names=None):
-    F, P, C, _ = uv.shape
-    names = names or [f"pt{p + 1}" for p in range(P)]
-    head = [f"{names[p]}_cam{c + 1}_{a}" for p in range(P) for c in range(C) for a in "XY"]
-    rows = [",".join(_num(v) for v in row) for row in uv.reshape(F, -1)]
-    path.write_text("\n".join([",".join(head), *rows]) + "\n")
-
-
-def write_dltdv_tsv(path, uv, names):
-    F, _P, _C, _ = uv.shape
-    full = np.nan_to_num(uv.reshape(F, -1), nan=0.0)
-    cols, rows = np.nonzero(full.T)  # column-major order, as MATLAB's find()
-    lines = ["Sparse format camera coordinates file", f"{F}\t{full.shape[1]}\t{len(rows)}"]
-    lines += [f"{r + 1}\t{c + 1}\t{full[r, c]:.6f}" for r, c in zip(rows, cols, strict=True)]
-    path.write_text("\n".join(lines) + "\n")
-    prefix = path.name[: -len("xypts.tsv")]
-    (path.parent / f"{prefix}pointNames.tsv").write_text(
-        "PointNames_to_go_with_DLTdv8a_sparsesave_arrays\n" + "\n".join(names) + "\n"
-    )
-
-
-def write_argus(path, uv, tracks):
-    _F, P, C, _ = uv.shape
-    cols = {
-        f"{tracks[p]}_cam_{c + 1}_{a}": uv[:, p, c, i]
-        for p in range(P)
-        for c in range(C)
-        for i, a in enumerate("xy")
-    }
-    pd.DataFrame({k: cols[k] for k in sorted(cols)}).to_csv(path, index=False, na_rep="NaN")
-
-
-def dlc_frame(uv_top, bodyparts, rng, scorer="DLC_resnet50_flightJan1shuffle1_100000"):
-    """One camera's DeepLabCut table: uv_top (F, P, 2) top-left px, NaN = not seen (such
-    predictions are placed far away with a low likelihood, as a tracker would)."""
-    F, P, _ = uv_top.shape
-    seen = np.isfinite(uv_top).all(axis=-1)
-    xy = np.where(seen[..., None], uv_top, np.array(FAR))
-    lik = np.where(seen, rng.uniform(0.95, 1.0, (F, P)), rng.uniform(0.0, 0.5, (F, P)))
-    cols = pd.MultiIndex.from_product(
-        [[scorer], bodyparts, ["x", "y", "likelihood"]], names=["scorer", "bodyparts", "coords"]
-    )
-    return pd.DataFrame(np.concatenate([xy, lik[..., None]], axis=-1).reshape(F, -1), columns=cols)
-
-
-def write_dlc(folder, uv_top, bodyparts, rng, ext="csv"):
-    """One DeepLabCut file per camera from uv_top (F, P, C, 2) → the file names."""
-    files = []
-    for c in range(uv_top.shape[2]):
-        df = dlc_frame(uv_top[:, :, c], bodyparts, rng)
-        name = f"cam{c + 1}DLC_resnet50_flight.{ext}"
-        if ext == "csv":
-            df.to_csv(folder / name)
-        else:
-            df.to_hdf(folder / name, key="df_with_missing", mode="w")
-        files.append(name)
-    return files
-
-
-def write_dlt(path, L):
-    path.write_text("\n".join(",".join(repr(float(x)) for x in row) for row in L.T) + "\n")
-
-
-def trial(folder, tracks_toml, *, origin="bottom-left", L=None):
-    (folder / "trial.toml").write_text(
-        f"""[trial]
-fps = 1000
-
-[cameras]
-names = ["cam1", "cam2", "cam3"]
-origin = "{origin}"
-image_size = [[{W}, {H}], [{W}, {H}], [{W}, {H}]]
-
-[calibration]
-dlt = "dlt_coefs.csv"
-
-[tracks]
-{tracks_toml}
-"""
-    )
-    write_dlt(folder / "dlt_coefs.csv", L)
-
-
-def run(folder) -> np.ndarray:
-    assert main(["run", str(folder), "--quiet"]) == 0
-    pts = pd.read_parquet(folder / "dfpipe" / "points3d.parquet")
-    F, P = pts["frame"].nunique(), pts["point"].nunique()
-    return pts[["x", "y", "z"]].to_numpy().reshape(F, P, 3)
-
-
-def _top(uv):
-    out = uv.copy()
-    out[..., 1] = H - out[..., 1]
-    return out
-
-
-def _flip_dlt(L):
-    from dfpipe.calibration.dlt import flip_v
-
-    return flip_v(L, H)
+    return make_flight()
 
 
 @pytest.fixture(scope="module")
@@ -175,9 +61,9 @@ def _same(got, ref, atol):
 def test_dltdv_tsv(flight, reference, tmp_path):
     names, L, uv, _ = flight
     # DLTdv 8 digitises top-left: a top-left trial, with the DLT in that origin
-    write_dltdv_tsv(tmp_path / "flightxypts.tsv", _top(uv), names)
+    write_dltdv_tsv(tmp_path / "flightxypts.tsv", to_top(uv), names)
     trial(tmp_path, 'format = "dltdv-tsv"\nfile = "flightxypts.tsv"', origin="top-left",
-          L=_flip_dlt(L))  # fmt: skip
+          L=flip_dlt(L))  # fmt: skip
     _same(run(tmp_path), reference, atol=1e-4)
     pts = pd.read_parquet(tmp_path / "dfpipe" / "points3d.parquet")
     assert list(pts["name"].iloc[: len(names)]) == names  # from pointNames.tsv
@@ -196,16 +82,16 @@ def test_argus(flight, reference, tmp_path):
 @pytest.mark.parametrize("origin", ["bottom-left", "top-left"])
 def test_dlc_csv(flight, reference, tmp_path, origin):
     names, L, uv, _ = flight
-    files = write_dlc(tmp_path, _top(uv), names, np.random.default_rng(0))
+    files = write_dlc(tmp_path, to_top(uv), names, np.random.default_rng(0))
     toml = f'format = "dlc"\nfiles = {files!r}'.replace("'", '"')
-    trial(tmp_path, toml, origin=origin, L=L if origin == "bottom-left" else _flip_dlt(L))
+    trial(tmp_path, toml, origin=origin, L=L if origin == "bottom-left" else flip_dlt(L))
     _same(run(tmp_path), reference, atol=1e-8)  # the far-away, unsure predictions ignored
 
 
 def test_dlc_likelihood_min_zero_uses_unsure_predictions(flight, reference, tmp_path):
     """The same files with likelihood_min = 0: the far-away predictions now spoil points."""
     names, L, uv, _ = flight
-    files = write_dlc(tmp_path, _top(uv), names, np.random.default_rng(0))
+    files = write_dlc(tmp_path, to_top(uv), names, np.random.default_rng(0))
     toml = f'format = "dlc"\nlikelihood_min = 0.0\nfiles = {files!r}'.replace("'", '"')
     # every camera used (with 3 cameras the outlier rule would drop one far view)
     trial(tmp_path, toml + "\n[triangulation]\noutlier_px = false", L=L)
@@ -217,7 +103,7 @@ def test_dlc_likelihood_min_zero_uses_unsure_predictions(flight, reference, tmp_
 
 def test_dlc_bodyparts_select_and_order(flight, reference, tmp_path):
     names, L, uv, _ = flight
-    files = write_dlc(tmp_path, _top(uv), names, np.random.default_rng(1))
+    files = write_dlc(tmp_path, to_top(uv), names, np.random.default_rng(1))
     pick = [names[5], names[0], names[2]]
     toml = f'format = "dlc"\nbodyparts = {pick!r}\nfiles = {files!r}'.replace("'", '"')
     trial(tmp_path, toml, L=L)
@@ -233,7 +119,7 @@ def test_dlc_h5_equals_csv(flight, tmp_path):
     for ext in ("csv", "h5"):
         folder = tmp_path / ext
         folder.mkdir()
-        files = write_dlc(folder, _top(uv), names, np.random.default_rng(2), ext=ext)
+        files = write_dlc(folder, to_top(uv), names, np.random.default_rng(2), ext=ext)
         toml = f'format = "dlc"\nfiles = {files!r}'.replace("'", '"')
         trial(folder, toml, L=L)
         out[ext] = run(folder)
@@ -259,7 +145,7 @@ def test_dlc_crop_and_frame_offsets(flight, reference, tmp_path):
     the 3D points of the uncropped, synchronised trial, where every camera has the frame."""
     names, L, uv, _ = flight
     rng = np.random.default_rng(4)
-    top = _top(uv)  # (F, P, C, 2) full-frame, top-left
+    top = to_top(uv)  # (F, P, C, 2) full-frame, top-left
     F, _P, C, _ = top.shape
     offs = [0, 3, -2]
     files, crops = [], []
