@@ -76,7 +76,7 @@ def overlay_points(cfg, out_dir: Path, camera: str, height: float) -> OverlayPoi
     """
     from dfpipe.calibration.camera import Rig
 
-    from ..pointfiles import read_xypts
+    from ..formats import read_tracks
     from .data import marker_matrix
 
     if camera not in cfg.cameras.names:
@@ -92,7 +92,7 @@ def overlay_points(cfg, out_dir: Path, camera: str, height: float) -> OverlayPoi
     rig = Rig.from_frame(read_table(Path(out_dir) / "calibration.parquet"))
     xyz = np.stack([marker_matrix(p3, k)[0] for k in "xyz"], axis=-1)  # (F, M, 3)
     _, names, frames = marker_matrix(p3, "x")
-    uv = read_xypts(cfg.tracks, cfg.cameras.n).data[:, :, c]  # (F, M, 2)
+    uv = read_tracks(cfg).data[:, :, c]  # (F, M, 2), in the trial's [tracks] format
     if uv.shape[:2] != xyz.shape[:2]:
         raise TrialError(
             cfg.tracks, None, "does not match points3d.parquet: run `dfpipe run` again"
