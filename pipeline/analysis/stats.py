@@ -33,7 +33,9 @@ def phase_average(
     Each half-stroke of every wingbeat (downstroke: t_start to t_start + downstroke_fraction
     × period; upstroke: from there to t_start + period) is resampled at phase
     0, 1/(n−1), …, 1 by the cubic spline through its finite samples (half-strokes with
-    fewer than 4 are left out), then averaged per wing × station × half over wingbeats and
+    fewer than 4 are left out; NaN where a grid point lies more than 1.5 frames beyond the
+    finite samples, e.g. an end inside a gap, rather than an extrapolated value), then
+    averaged per wing × station × half over wingbeats and
     trials. wings : wings.parquet rows (frame × wing × station, time_s); wingbeats :
     wingbeats.parquet rows; both may hold many trials (``trial`` column).
 
@@ -51,6 +53,7 @@ def phase_average(
         if g is None:
             continue
         t = g["time_s"].to_numpy(dtype=float)
+        dt = float(np.nanmedian(np.diff(t))) if t.size > 1 else 0.0  # one frame, s
         y = g[cols].to_numpy(dtype=float)
         t0 = beats["t_start_s"].to_numpy(dtype=float)
         period = beats["period_s"].to_numpy(dtype=float)
@@ -63,7 +66,15 @@ def phase_average(
                 for c in range(len(cols)):
                     ok = np.isfinite(ys[:, c])
                     if ok.sum() >= _MIN_SAMPLES:
-                        out[:, c] = CubicSpline(seg[ok], ys[ok, c])(ta + grid * (te - ta))
+                        tq = ta + grid * (te - ta)
+                        v = CubicSpline(seg[ok], ys[ok, c])(tq)
+                        # The sub-frame reversal times lie up to a frame beyond the samples;
+                        # farther (an end inside a gap) a cubic would be extrapolated into
+                        # invented values: NaN there.
+                        ts = seg[ok]
+                        reach = 1.5 * dt
+                        v[(tq < ts[0] - reach) | (tq > ts[-1] + reach)] = np.nan
+                        out[:, c] = v
                 if np.isfinite(out).any():
                     curves.setdefault((key[1], key[2], half), []).append(out)
     rows = []

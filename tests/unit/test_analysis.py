@@ -65,6 +65,22 @@ def test_phase_average_recovers_the_half_stroke_shapes():
     assert pa["stroke_deg_sd"].max() < 1e-3  # identical wingbeats
 
 
+def test_phase_average_does_not_extrapolate_into_a_gap():
+    # The end of one downstroke lies in a 10-frame gap (the stage keeps wingbeats with gaps
+    # up to a tenth of a period): a cubic extrapolated over it invented values of hundreds
+    # of degrees; that half-stroke is NaN there instead, and the others carry the mean.
+    wings, beats = _tables()
+    period = 1 / HZ
+    t_rev = 2 * period + 0.45 * period  # end of the third downstroke
+    gap = (wings["time_s"] > t_rev - 10 / FPS) & (wings["time_s"] <= t_rev + 1e-9)
+    wings.loc[gap, ["stroke_deg", "pitch_deg"]] = np.nan
+    pa = phase_average(wings, beats, n=50)
+    d = pa[pa["half"] == "down"]
+    u = d["phase"].to_numpy()
+    assert np.abs(d["stroke_deg_mean"] - 40 * np.cos(np.pi * u)).max() < 1e-3
+    assert np.abs(d["pitch_deg_mean"] - (30 + 10 * u)).max() < 1e-3
+
+
 def test_phase_average_sd_is_the_noise_across_trials():
     parts = [_tables(n_beats=20, noise=1.0, trial=f"t{k}", seed=k) for k in range(3)]
     wings = pd.concat([p[0] for p in parts])
