@@ -144,7 +144,7 @@ def _read_head(path: Path) -> str:
 
     The header is one line when it holds no quote (a quoted cell may span lines) and ends
     in LF or CRLF; reading just that line keeps a large file from being decoded when its
-    rows go to the C parser anyway.
+    rows go to the fast reader anyway.
     """
     try:
         with open(path, "rb") as fh:
@@ -210,34 +210,20 @@ def _read_csv(path: Path, header_only: bool = False, text: str | None = None) ->
     return _Csv(path, cols, [rec for _, rec in data], [line for line, _ in data])
 
 
-# The missing-value spellings the C parser is told about (the careful path accepts any case)
+# The missing-value spellings the fast reader is told about (the careful path accepts any case)
 _NA_FAST = ["", "NaN", "nan", "NAN", "NA", "na", "-nan", "+nan", "-NaN", "+NaN"]
-# The only bytes the rows of a file for the C parser may hold: any other (quotes, other
-# letters, non-ASCII) sends a file to the careful path; the C parser would read "TRUE" as 1.
-# _scan deletes the cell bytes first and counts the separators in what is left.
-_CELL_BYTES = b"0123456789eE.+-nNaA \t\f\v"
-_SEPARATORS = b",\n\r"
 _WHITE = b" \t\n\r\f\v"
-_CHUNK = 1 << 24  # bytes per read while scanning a file for the fast path
+_CHUNK = 1 << 24  # bytes per read while looking for empty lines
 _HEADER_MAX = 1 << 24  # a longer first line is not a point-file header (careful path)
+_EMPTY_LINES = (b"\n\n", b"\n\r\n", b"\r\r")  # an empty line inside the rows
 
 
-def _data_end(chunk: bytes) -> int:
-    """Length of ``chunk`` without its trailing white space (copies only a short tail)."""
-    tail = len(chunk[-256:].rstrip(_WHITE))
-    if tail:
-        return len(chunk) - min(len(chunk), 256) + tail
-    return len(chunk.rstrip(_WHITE))
+def _span(path: Path, header_lines: int) -> tuple[str, int, int] | None:
+    """(first header line, first and end byte of the rows) of a file, else None.
 
-
-def _scan(path: Path) -> tuple[str, int] | None:
-    """(header line, data rows) of a file the C parser can read as is, else None.
-
-    Clean: a UTF-8 header line ending in a newline; rows of only ``_CELL_BYTES`` and
-    ``_SEPARATORS``, lines ending in LF or CRLF (not a lone CR), every row as many commas
-    as the header (checked by the total: the caller has pandas refuse any row with more
-    fields), no empty line before the last row. Read in chunks, so the check costs no
-    memory.
+    None unless the header is ``header_lines`` lines of UTF-8, each ending in a newline,
+    the first with at least two fields, and rows follow. The rows end before the trailing
+    white space (read from the end of the file: nothing else is read here).
     """
     with open(path, "rb") as fh:
         head = fh.readline(_HEADER_MAX)
@@ -247,75 +233,134 @@ def _scan(path: Path) -> tuple[str, int] | None:
             header = head.decode("utf-8-sig").rstrip("\r\n")
         except UnicodeDecodeError:
             return None
-        commas = lf = cr = crlf = trail_lf = 0
-        seen_data = prev_cr = False
-        while chunk := fh.read(_CHUNK):
-            seps = chunk.translate(None, _CELL_BYTES)  # a few % of the chunk
-            if seps.translate(None, _SEPARATORS):
+        for _ in range(header_lines - 1):
+            if not fh.readline(_HEADER_MAX).endswith(b"\n"):
                 return None
-            commas += seps.count(b",")
-            lf += seps.count(b"\n")
-            n_cr = seps.count(b"\r")
-            if n_cr or prev_cr:
-                cr += n_cr
-                crlf += chunk.count(b"\r\n") + (prev_cr and chunk[:1] == b"\n")
-                prev_cr = chunk.endswith(b"\r")
-            end = _data_end(chunk)  # newlines after it are trailing (so far)
-            if end:
-                seen_data, trail_lf = True, chunk.count(b"\n", end)
-            else:
-                trail_lf += chunk.count(b"\n")
-    n = header.count(",")
-    rows = lf - trail_lf + 1 if seen_data else 0
-    if cr != crlf or n == 0 or rows == 0 or commas != n * rows:
+        start, stop = fh.tell(), fh.seek(0, 2)
+        while stop > start:  # trailing white space, a block at a time from the end
+            block = min(stop - start, 1 << 16)
+            fh.seek(stop - block)
+            kept = len(fh.read(block).rstrip(_WHITE))
+            stop -= block - kept
+            if kept:
+                break
+    if "," not in header or stop <= start:
         return None
-    return header, rows
+    return header, start, stop
+
+
+def _has_empty_line(path: Path, start: int, stop: int) -> bool:
+    """Whether bytes [start, stop) of the file hold an empty line (the line before
+    ``start`` ended in a newline)."""
+    with open(path, "rb") as fh:
+        fh.seek(start - 1)
+        tail, pos = b"", start - 1
+        while pos < stop:
+            chunk = tail + fh.read(min(_CHUNK, stop - pos))
+            if any(e in chunk for e in _EMPTY_LINES):
+                return True
+            pos += len(chunk) - len(tail)
+            tail = chunk[-2:]
+    return False
+
+
+class _Window(io.RawIOBase):
+    """Bytes [start, stop) of an open binary file, as a stream (for pyarrow's reader)."""
+
+    def __init__(self, fh, start: int, stop: int) -> None:
+        fh.seek(start)
+        self._fh, self._left = fh, stop - start
+
+    def readable(self) -> bool:
+        return True
+
+    def readinto(self, b) -> int:
+        n = self._fh.readinto(memoryview(b)[: min(len(b), self._left)]) if self._left else 0
+        self._left -= n
+        return n
+
+
+def _fast_rows(path: Path, header_lines: int = 1) -> tuple[str, np.ndarray] | None:
+    """First header line and (R, K) values of a plain numeric CSV, else None.
+
+    The rows after ``header_lines`` header lines go through pyarrow's CSV reader (exact
+    float parsing, C++, the GIL released: files read in threads parse in parallel), one
+    block at a time into the (R, K) array, so reading needs about the memory of the values
+    and the file is read once. K is the header's field count. Anything but plain numbers
+    and ``_NA_FAST`` gives None, and the careful path decides and words the error: a row
+    with another field count, an empty line before the last row, a quoted cell (quotes are
+    not special here), a word, a value beyond the bound (``inf`` too), a NaN spelled
+    otherwise.
+    """
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    span = _span(path, header_lines)
+    if span is None:
+        return None
+    header, start, stop = span
+    K = header.count(",") + 1
+    names = [f"c{j}" for j in range(K)]
+    with open(path, "rb") as fh:  # rows expected: from the newlines of the first MiB
+        fh.seek(start)
+        first = fh.read(min(stop - start, 1 << 20))
+    rows = first.count(b"\n") + 1
+    if len(first) < stop - start:
+        rows = int(rows * (stop - start) / len(first) * 1.1) + 16
+    values = np.empty((rows, K))
+    r = nulls = 0
+    try:
+        with open(path, "rb") as fh:
+            reader = pacsv.open_csv(
+                _Window(fh, start, stop),
+                read_options=pacsv.ReadOptions(column_names=names, use_threads=True),
+                parse_options=pacsv.ParseOptions(quote_char=False, ignore_empty_lines=False),
+                convert_options=pacsv.ConvertOptions(
+                    column_types=dict.fromkeys(names, pa.float64()),
+                    null_values=_NA_FAST,
+                    strings_can_be_null=False,
+                ),
+            )
+            for batch in reader:
+                n = batch.num_rows
+                if r + n > len(values):  # longer than the first MiB said: grow by half
+                    grown = np.empty((max(r + n, len(values) * 3 // 2), K))
+                    grown[:r] = values[:r]
+                    values = grown
+                for j, col in enumerate(batch.columns):
+                    values[r : r + n, j] = col.to_numpy(zero_copy_only=False)
+                    nulls += col.null_count
+                r += n
+    except (pa.ArrowInvalid, ValueError):
+        return None  # a cell that is not a number, a row with more or fewer fields
+    values = values[:r]
+    if not _within_bound(values):
+        return None
+    nan = np.isnan(values)
+    # A NaN that is not a null was spelled otherwise ("Nan", "nan(0x1)"): the careful path
+    # knows which spellings are missing values.
+    if np.count_nonzero(nan) != nulls:
+        return None
+    # The reader takes an empty line for a row of nulls, which an empty row (",,,") also is.
+    if nulls and nan.all(axis=1).any() and _has_empty_line(path, start, stop):
+        return None
+    return header, values
 
 
 def _fast_values(path: Path) -> tuple[list[str], np.ndarray] | None:
-    """Header and (R, K) values of a clean point file by pandas' C parser, else None.
+    """Header and (R, K) values of a clean point file by the fast reader, else None.
 
     Clean (``_scan``): no quotes, every row with as many fields as the header, every cell a
-    number within the bound or a common missing spelling. The C parser reads such a file
-    several times faster than the careful path (``_read_csv`` + ``_numbers``), which
-    decides, and words the error, for anything else: None sends the caller there. The file
-    goes to pandas by its path, never as one string, so reading it needs about the memory
-    of ``pandas.read_csv`` itself.
+    number within the bound or a common missing spelling. The fast reader (``_fast_rows``)
+    reads such a file several times faster than the careful path (``_read_csv`` +
+    ``_numbers``), which decides, and words the error, for anything else: None sends the
+    caller there.
     """
-    scanned = _scan(path)
-    if scanned is None:
+    fast = _fast_rows(path)
+    if fast is None:
         return None
-    header, rows = scanned
-    try:
-        df = pd.read_csv(
-            path,
-            header=0,
-            dtype=np.float64,
-            engine="c",
-            na_values=_NA_FAST,
-            keep_default_na=False,
-            encoding="utf-8-sig",
-        )
-    except (ValueError, pd.errors.ParserError):
-        return None  # a cell that is not a number, a row with more fields: the careful path
-    cols = [c.strip().strip('"') for c in header.split(",")]
-    # A first row with more fields than the header becomes pandas' index: not a RangeIndex.
-    if not isinstance(df.index, pd.RangeIndex) or df.shape != (rows, len(cols)):
-        return None
-    # pandas keeps one block per column: move them into one (R, K) array one at a time, so
-    # that the copy never holds the file twice (df.to_numpy() would).
-    columns = [df.iloc[:, j].to_numpy(dtype=float) for j in range(len(cols))]  # no copies
-    del df
-    values = np.empty((rows, len(cols)))
-    step = 16  # columns per copy: 128-byte runs of each row, one small temporary
-    for j in range(0, len(cols), step):
-        block = columns[j : j + step]
-        columns[j : j + step] = [None] * len(block)  # each column is freed once copied
-        values[:, j : j + len(block)] = np.stack(block, axis=1)
-        del block
-    if not _within_bound(values):
-        return None
-    return cols, values
+    header, values = fast
+    return [c.strip().strip('"') for c in header.split(",")], values
 
 
 def _within_bound(values: np.ndarray) -> bool:
@@ -334,7 +379,7 @@ def _load(
     The header goes through ``layout`` (header columns → point names and column index, or a
     TrialError) before any row is split or parsed, so a file with the wrong layout (another
     delimiter, say) gets a header error, not a cell error. A clean file is then read by the
-    C parser (``_fast_values``) without being decoded here; anything else is decoded once
+    fast reader (``_fast_values``) without being decoded here; anything else is decoded once
     and split by the careful path, which comes back with the split file. Where the fast one
     sufficed, the path stands in for it (``_check_whole`` splits the file only to word an
     error).

@@ -94,11 +94,8 @@ def _per_camera(cfg: TrialConfig) -> tuple[list[np.ndarray], tuple[str, ...]]:
     """Each camera's points as its file holds them: C arrays (F_c, P, 2) px, point names."""
     src, C = source(cfg), cfg.cameras.n
     if src.format == "dlc":
-        first = dlc.read(src.files[0], src.bodyparts, src.likelihood_min)
-        cams = [first] + [
-            dlc.read(f, src.bodyparts or first.names, src.likelihood_min) for f in src.files[1:]
-        ]
-        return [c.data for c in cams], first.names
+        cams = dlc.read_all(list(src.files), src.bodyparts, src.likelihood_min)
+        return [c.data for c in cams], cams[0].names
     reader = {"dltdv": dltdv.read_xypts, "dltdv-tsv": dltdv_tsv.read, "argus": argus.read}
     tab = reader[src.format](src.files[0], C)
     return [tab.data[:, :, c] for c in range(C)], tab.names

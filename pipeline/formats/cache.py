@@ -12,21 +12,24 @@ Cached arrays are made read-only, so that a caller cannot change what the next o
 
 from __future__ import annotations
 
+import os
 import threading
 from collections import OrderedDict
-from collections.abc import Callable, Hashable, Iterator
+from collections.abc import Callable, Hashable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
 
-__all__ = ["MAX_ENTRIES", "memo", "parse_once"]
+__all__ = ["MAX_ENTRIES", "memo", "memo_all", "parse_once", "thread_map"]
 
 MAX_ENTRIES = 32
 """Parsed files kept at most (a trial names about ten; a DeepLabCut trial one per camera)."""
 
 T = TypeVar("T")
+U = TypeVar("U")
 
 _state = threading.local()
 
@@ -61,6 +64,16 @@ def _freeze(value: Any) -> Any:
     return value
 
 
+def _key(kind: str, path: Path, params: Hashable) -> tuple | None:
+    """The memo key of a file (None when it cannot be stat'ed: read, never cached)."""
+    try:
+        full = Path(path).resolve()
+        st = full.stat()
+    except OSError:
+        return None
+    return (kind, str(full), st.st_size, st.st_mtime_ns, params)
+
+
 def memo(kind: str, path: Path, params: Hashable, read: Callable[[], T]) -> T:
     """``read()``, or its result from earlier in this ``parse_once`` block.
 
@@ -69,14 +82,9 @@ def memo(kind: str, path: Path, params: Hashable, read: Callable[[], T]) -> T:
     (the reader words the error), never cached.
     """
     store = _store()
-    if store is None:
+    key = None if store is None else _key(kind, path, params)
+    if key is None:
         return read()
-    try:
-        full = Path(path).resolve()
-        st = full.stat()
-    except OSError:
-        return read()
-    key = (kind, str(full), st.st_size, st.st_mtime_ns, params)
     if key in store:
         store.move_to_end(key)
         return store[key]
@@ -85,3 +93,41 @@ def memo(kind: str, path: Path, params: Hashable, read: Callable[[], T]) -> T:
     while len(store) > MAX_ENTRIES:
         store.popitem(last=False)
     return value
+
+
+def memo_all(kind: str, paths: Sequence[Path], read: Callable[[Path], T]) -> list[T]:
+    """``[memo(kind, p, None, lambda: read(p)) for p in paths]``, the reads in threads.
+
+    For readers that spend their time outside the GIL (pyarrow's CSV parser): the files of
+    a multi-camera trial are parsed in parallel, at most one thread per core. Results and
+    the memo are handled in this thread, in the order of ``paths``; the first failing path
+    (in that order) raises its error, as a loop would.
+    """
+    store = _store()
+    keys = [None if store is None else _key(kind, p, None) for p in paths]
+    todo = [i for i, k in enumerate(keys) if k is None or k not in store]
+    fresh = dict(zip(todo, thread_map(read, [paths[i] for i in todo]), strict=True))
+    got = {i: store[k] for i, k in enumerate(keys) if i not in fresh}  # before any eviction
+    for i in got:
+        store.move_to_end(keys[i])
+    for i in todo:
+        k = keys[i]
+        if store is not None and k is not None:
+            fresh[i] = store[k] = _freeze(fresh[i])
+            while len(store) > MAX_ENTRIES:
+                store.popitem(last=False)
+    return [fresh[i] if i in fresh else got[i] for i in range(len(paths))]
+
+
+def thread_map(fn: Callable[[U], T], items: Sequence[U]) -> list[T]:
+    """``[fn(x) for x in items]``, in at most one thread per core.
+
+    For work that runs outside the GIL (pyarrow's parser, numpy's copies). The first
+    failing item, in the order of ``items``, raises its error, as the loop would.
+    """
+    workers = min(len(items), os.cpu_count() or 1)
+    if workers <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(workers) as pool:
+        futures = [pool.submit(fn, x) for x in items]
+    return [f.result() for f in futures]

@@ -20,7 +20,6 @@ DeepLabCut's, a cell that is not a number, an index that does not count up, x wi
 from __future__ import annotations
 
 import importlib.util
-import io
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -31,9 +30,9 @@ import pandas as pd
 
 from .. import pointfiles as pf
 from ..errors import TrialError
-from .cache import memo
+from .cache import memo, memo_all, thread_map
 
-__all__ = ["DlcCamera", "read", "read_header"]
+__all__ = ["DlcCamera", "read", "read_all", "read_header"]
 
 _LEVELS = ("scorer", "bodyparts", "coords")
 _COORDS = ("x", "y", "likelihood")
@@ -138,30 +137,10 @@ def _csv(path: Path) -> _Raw:
     rows = _header_rows(path)
     names = _check_levels(path, rows, lambda i: f"line {i + 1}")
     K = 1 + 3 * len(names)
-    raw = path.read_bytes()
-    buf = np.frombuffer(raw, dtype=np.uint8)
-    # Clean: no quotes, and as many commas as K − 1 per line. Then the C parser is exact;
-    # otherwise the careful reader (pointfiles) names the line.
-    n_lines = int(np.count_nonzero(buf == 10)) + (0 if raw.endswith(b"\n") else 1)
-    clean = b'"' not in raw and int(np.count_nonzero(buf == 44)) == (K - 1) * n_lines
-    values = None
-    if clean:
-        try:
-            df = pd.read_csv(
-                io.BytesIO(raw),
-                header=None,
-                skiprows=3,
-                dtype=np.float64,
-                engine="c",
-                na_values=pf._NA_FAST,
-                keep_default_na=False,
-                encoding="utf-8-sig",
-            )
-            values = df.to_numpy()
-            if values.shape[1] != K or not (np.abs(values[np.isfinite(values)]) <= 1e9).all():
-                values = None
-        except (ValueError, pd.errors.ParserError, pd.errors.EmptyDataError):
-            values = None
+    # A clean file (numbers only, K fields per row) goes to the fast reader; anything else
+    # to the careful reader (pointfiles), which names the line.
+    fast = pf._fast_rows(path, header_lines=3)
+    values = fast[1] if fast is not None and fast[1].shape[1] == K else None
     if values is None:
         try:  # line lengths, quotes; header = line 1, rows after it
             t = pf._read_csv(path)
@@ -282,15 +261,14 @@ def _checked(t: _Raw) -> None:
     B = len(t.bodyparts)
     v = t.values.reshape(len(idx), B, 3)
     lik = v[..., 2]
-    bad = np.isfinite(lik) & ((lik < 0) | (lik > 1))
-    if bad.any():
-        r, b = (int(x) for x in np.argwhere(bad)[0])
+    # NaN-ignoring min and max first (no temporaries); the cell only when one is out
+    if lik.size and (np.fmin.reduce(lik, axis=None) < 0 or np.fmax.reduce(lik, axis=None) > 1):
+        r, b = (int(x) for x in np.argwhere((lik < 0) | (lik > 1))[0])
         raise TrialError(t.path, t.where(r, 3 * b + 2), f"likelihood {lik[r, b]:g} outside [0, 1]")
-    seen = np.isfinite(v[..., :2])
-    partial = seen.any(axis=-1) & ~seen.all(axis=-1)
+    partial = np.isnan(v[..., 0]) != np.isnan(v[..., 1])  # values are finite or NaN
     if partial.any():
         r, b = (int(x) for x in np.argwhere(partial)[0])
-        j = 3 * b + (1 if seen[r, b, 0] else 0)
+        j = 3 * b + (0 if np.isnan(v[r, b, 0]) else 1)
         raise TrialError(
             t.path, t.where(r, j), f"missing, but the other is given: {pf._PIXEL_PAIR}"
         )
@@ -304,13 +282,14 @@ def read_header(path: str | Path) -> tuple[str, ...]:
     return tuple(_check_levels(path, _header_rows(path), lambda i: f"line {i + 1}"))
 
 
-def _table(path: Path) -> _Raw:
-    def load() -> _Raw:
-        t = _h5(path) if path.suffix.lower() in (".h5", ".hdf5") else _csv(path)
-        _checked(t)
-        return t
+def _load(path: Path) -> _Raw:
+    t = _h5(path) if path.suffix.lower() in (".h5", ".hdf5") else _csv(path)
+    _checked(t)
+    return t
 
-    return memo("dlc-table", path, None, load)
+
+def _table(path: Path) -> _Raw:
+    return memo("dlc-table", path, None, lambda: _load(path))
 
 
 def read(
@@ -324,8 +303,28 @@ def read(
     bodyparts : the bodyparts to use, in point order (default: all, in header order);
     likelihood_min : predictions below it are NaN.
     """
-    path = Path(path)
-    t = _table(path)
+    return _camera(_table(Path(path)), bodyparts, likelihood_min, where_key)
+
+
+def read_all(
+    paths: list[Path], bodyparts: tuple[str, ...] | None = None, likelihood_min: float = 0.9
+) -> list[DlcCamera]:
+    """Every camera's file → DlcCamera each, parsed in parallel (``memo_all``).
+
+    bodyparts : as ``read``; default: the first file's, in its header order, for every file.
+    """
+    tables = memo_all("dlc-table", [Path(p) for p in paths], _load)
+    first = _camera(tables[0], bodyparts, likelihood_min, "[tracks] bodyparts")
+    names = bodyparts or first.names
+    return [first, *thread_map(lambda t: _camera(t, names, likelihood_min), tables[1:])]
+
+
+def _camera(
+    t: _Raw,
+    bodyparts: tuple[str, ...] | None,
+    likelihood_min: float,
+    where_key: str = "[tracks] bodyparts",
+) -> DlcCamera:
     names = list(t.bodyparts)
     if bodyparts is None:
         pick = list(range(len(names)))
@@ -334,13 +333,15 @@ def read(
         missing = [b for b in bodyparts if b not in pos]
         if missing:
             raise TrialError(
-                path,
+                t.path,
                 "header",
                 f"no bodypart {pf._q(missing[0])} ({where_key}); the file's bodyparts: "
                 f"{', '.join(names)}",
             )
         pick = [pos[b] for b in bodyparts]
-    v = t.values.reshape(len(t.index), len(names), 3)[:, pick]
-    keep = v[..., 2] >= likelihood_min  # NaN likelihood compares False: missing
-    data = np.where(keep[..., None], v[..., :2], np.nan)
-    return DlcCamera(path, data, tuple(names[i] for i in pick))
+    v = t.values.reshape(len(t.index), len(names), 3)
+    if pick != list(range(len(names))):
+        v = v[:, pick]
+    data = v[..., :2].copy()
+    data[~(v[..., 2] >= likelihood_min)] = np.nan  # a NaN likelihood too: missing
+    return DlcCamera(t.path, data, tuple(names[i] for i in pick))

@@ -361,6 +361,8 @@ def test_xyz_point_has_all_coordinates_or_none(tmp_path):
         "1,2,NA,NA\n-nan,+nan,3,4\n",
         "1,2,3,4\n5,6,7,8",  # no newline after the last row
         "1,2,3,4\n5,6,7,8\n  \n\t\n",  # white space after the last row
+        "1,2,3,4\r5,6,7,8\r",  # lone CR line ends (old Mac)
+        "1,,,\n,,,\n5,6,7,8\n",  # empty rows: all missing, not empty lines
     ],
 )
 def test_fast_path_reads_clean_files_as_the_careful_path_does(tmp_path, body):
@@ -368,7 +370,7 @@ def test_fast_path_reads_clean_files_as_the_careful_path_does(tmp_path, body):
 
     path = _write(tmp_path, XY2 + body)
     fast = _fast_values(path)
-    assert fast is not None  # clean: taken by the C parser
+    assert fast is not None  # plain numbers: taken by the fast reader
     careful = _read_csv(path)
     assert fast[0] == careful.cols
     np.testing.assert_array_equal(fast[1], _numbers(careful))
@@ -376,10 +378,12 @@ def test_fast_path_reads_clean_files_as_the_careful_path_does(tmp_path, body):
 
 @pytest.mark.parametrize("body", ["1,2,3\n", '1,"2",3,4\n', "1,TRUE,3,4\n", "1,inf,3,4\n",
                                   "1,2,3,4\n\n5,6,7,8\n", "1,2e10,3,4\n", "1,-2e10,3,4\n",
-                                  "1,2,3,4\r5,6,7,8\r",  # lone CR line ends
                                   "1,2,3\n5,6,7,8,9\n",  # a short and a long row: same commas
                                   "1,2,3,4,5\n5,6,7\n",  # the long one first (pandas' index)
                                   "1,2,3,4\n5,6,7,8\n\u00e9\n",  # not ASCII
+                                  ",,,\n\n5,6,7,8\n",  # an empty line after an empty row
+                                  "1,2,3,4\r,,,\r\r5,6,7,8\r",  # the same with CR line ends
+                                  "1,nan(0x1),3,4\n",  # a NaN spelling the careful path refuses
                                   ""])  # fmt: skip
 def test_fast_path_leaves_anything_else_to_the_careful_path(tmp_path, body):
     from dfpipe.pipeline.pointfiles import _fast_values
@@ -400,6 +404,23 @@ def test_fast_path_scans_in_chunks(tmp_path, monkeypatch):
         assert fast is not None and fast[0] == whole[0]
         np.testing.assert_array_equal(fast[1], whole[1])
     assert whole[1].shape == (40, 4) and whole[1][39].tolist()[:2] == [39.0, 39.5]
+
+
+def test_empty_lines_are_found_across_chunk_boundaries(tmp_path, monkeypatch):
+    # The fast reader takes an empty line for a row of nulls; the look for one runs only
+    # when such rows exist, in chunks, and finds one split between two chunks.
+    from dfpipe.pipeline import pointfiles
+
+    rows = ["1,2,3,4", ",,,", "5,6,7,8", ",,,", "9,10,11,12"]
+    for end in ("\n", "\r\n"):
+        clean = _write(tmp_path, XY2 + end.join(rows) + end, "clean.csv")
+        holed = _write(tmp_path, XY2 + end.join([*rows[:3], "", *rows[3:]]) + end, "holed.csv")
+        for chunk in (1, 2, 3, 7, 64):
+            monkeypatch.setattr(pointfiles, "_CHUNK", chunk)
+            fast = pointfiles._fast_values(clean)
+            assert fast is not None and fast[1].shape == (5, 4)
+            assert np.isnan(fast[1][[1, 3]]).all()
+            assert pointfiles._fast_values(holed) is None
 
 
 def test_a_non_ascii_header_takes_the_fast_path(tmp_path):
