@@ -18,8 +18,8 @@ Method
    points exist (sparse recordings see most wand frames in neighbouring pairs only), by
    an essential matrix with the placed camera it shares most frames with. Cameras are
    chained this way; no camera needs to see every frame.
-2. *Bundle adjustment* (``scipy.optimize.least_squares``, ``trf``, sparse Jacobian by
-   finite differences over ``jac_sparsity``, robust loss, ``x_scale="jac"``) over each
+2. *Bundle adjustment* (``scipy.optimize.least_squares``, ``trf``, analytic sparse
+   Jacobian (``_Bundle.jacobian``), robust loss, ``x_scale="jac"``) over each
    camera's pose (rotation vector, translation), focal length, principal point (and k1, k2
    with ``distortion="radial2"``), each wand frame as centre + unit direction with the ends
    at ±L/2 — which enforces the wand length exactly and fixes the scale — and the
@@ -464,6 +464,26 @@ class _Obs:
     uv: np.ndarray  # (n, 2)
 
 
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) cross-product matrices [v]× of v (n, 3)."""
+    out = np.zeros((*v.shape[:-1], 3, 3))
+    out[..., 0, 1], out[..., 0, 2], out[..., 1, 2] = -v[..., 2], v[..., 1], -v[..., 0]
+    out[..., 1, 0], out[..., 2, 0], out[..., 2, 1] = v[..., 2], -v[..., 1], v[..., 0]
+    return out
+
+
+def _right_jacobian(phi: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) right Jacobians of SO(3) at rotation vectors phi (n, 3):
+    R(φ + δ) ≈ R(φ) exp([J_r δ]×)."""
+    th = np.linalg.norm(phi, axis=1)[:, None, None]
+    K = _skew(phi)
+    small = th < 1e-6
+    t = np.where(small, 1.0, th)
+    a = np.where(small, 0.5, (1 - np.cos(t)) / t**2)  # series: 1/2 − θ²/24
+    b = np.where(small, 1.0 / 6.0, (t - np.sin(t)) / t**3)  # series: 1/6 − θ²/120
+    return np.eye(3) - a * K + b * (K @ K)
+
+
 def _tangent_basis(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors (Fw, 3) completing the directions d (Fw, 3) to orthonormal bases."""
     helper = np.where(np.abs(d[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
@@ -540,33 +560,105 @@ class _Bundle:
     def residuals(self, x):
         return (self.predict(x) - self.obs.uv).ravel()
 
-    def sparsity(self) -> scipy.sparse.csr_matrix:
-        """Which parameters each residual (2 per observation) depends on."""
+    def _blocks(self) -> list[tuple[np.ndarray, np.ndarray, int]]:
+        """(observations, first column, width) of each block of parameters a residual
+        depends on: pose (cameras 2…), intrinsics, wand frame, background point."""
         n = len(self.obs.cam)
         cam, pt = self.obs.cam, self.obs.point
-        blocks = []  # (observation index, first column, width) of each dependency block
         moved = np.flatnonzero(cam > 0)
-        blocks.append((moved, 6 * (cam[moved] - 1), 6))
-        blocks.append((np.arange(n), self.off_int + self.n_int * cam, self.n_int))
         wand = np.flatnonzero(pt < 2 * self.n_wand)
-        blocks.append((wand, self.off_fr + 5 * (pt[wand] // 2), 5))
         bgo = np.flatnonzero(pt >= 2 * self.n_wand)
-        blocks.append((bgo, self.off_bg + 3 * (pt[bgo] - 2 * self.n_wand), 3))
-        rows, cols = [], []
-        for i, start, width in blocks:  # four blocks, each vectorised over observations
-            c = (start[:, None] + np.arange(width)).ravel()
-            for comp in (0, 1):  # the u and v residual of each observation
-                rows.append(np.repeat(2 * i + comp, width))
-                cols.append(c)
-        rows, cols = np.concatenate(rows), np.concatenate(cols)
-        data = np.ones(rows.size, dtype=np.int8)
-        return scipy.sparse.csr_matrix((data, (rows, cols)), shape=(2 * n, self.size))
+        return [
+            (moved, 6 * (cam[moved] - 1), 6),
+            (np.arange(n), self.off_int + self.n_int * cam, self.n_int),
+            (wand, self.off_fr + 5 * (pt[wand] // 2), 5),
+            (bgo, self.off_bg + 3 * (pt[bgo] - 2 * self.n_wand), 3),
+        ]
+
+    def _sparse(self, values: list[np.ndarray]) -> scipy.sparse.csr_matrix:
+        """The (2n, size) matrix with the blocks' entries: values[b] (n_b, 2, width_b)."""
+        rows, cols, data = [], [], []
+        for (i, start, width), v in zip(self._blocks(), values, strict=True):
+            c = start[:, None] + np.arange(width)  # (n_b, width)
+            rows.append(np.repeat(2 * i[:, None] + np.arange(2), width, axis=1).ravel())
+            cols.append(np.repeat(c[:, None, :], 2, axis=1).ravel())
+            data.append(np.broadcast_to(v, (len(i), 2, width)).ravel())
+        n = len(self.obs.cam)
+        return scipy.sparse.csr_matrix(
+            (np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(2 * n, self.size),
+        )
+
+    def sparsity(self) -> scipy.sparse.csr_matrix:
+        """Which parameters each residual (2 per observation: u, v) depends on."""
+        return self._sparse([np.ones((1, 2, w)) for _, _, w in self._blocks()])
+
+    def jacobian(self, x) -> scipy.sparse.csr_matrix:
+        """d residuals / d x (2n, size), analytic: the chain through ``_project``.
+
+        Per observation of point X in camera (R, t, f, c, k): Xc = R X + t, x = Xc[:2]/Xc[2],
+        uv = f x (1 + k1 r² + k2 r⁴) + c. The rotation-vector derivative is
+        d(R X)/dφ = −R [X]× J_r(φ), J_r the right Jacobian of SO(3).
+        """
+        cams, centre, d, bg = self.unpack(x)
+        cam, pt = self.obs.cam, self.obs.point
+        R = cams.R
+        X = self.points(centre, d, bg)[pt]  # (n, 3)
+        RX = np.einsum("nij,nj->ni", R[cam], X)
+        Xc = RX + cams.t[cam]
+        z = Xc[:, 2]
+        xn = Xc[:, :2] / z[:, None]
+        r2 = np.sum(xn * xn, axis=1)
+        k1, k2 = cams.k[cam, 0], cams.k[cam, 1]
+        rad = 1.0 + k1 * r2 + k2 * r2 * r2
+        f = cams.f[cam]
+        # d uv / d xn (n, 2, 2) and d xn / d Xc (n, 2, 3) → A = d uv / d Xc = d uv / d t
+        D = (f * rad)[:, None, None] * np.eye(2) + (2 * f * (k1 + 2 * k2 * r2))[:, None, None] * (
+            xn[:, :, None] * xn[:, None, :]
+        )
+        P = np.zeros((len(z), 2, 3))
+        P[:, 0, 0] = P[:, 1, 1] = 1.0 / z
+        P[:, :, 2] = -xn / z[:, None]
+        A = D @ P
+        B = A @ R[cam]  # d uv / d X
+        blocks = self._blocks()
+        # pose of cameras 2…: [d/dφ | d/dt]
+        mv = blocks[0][0]
+        Jr = _right_jacobian(cams.rvec[cam[mv]])
+        dphi = -(B[mv] @ _skew(X[mv])) @ Jr  # A R [X]x: A (−R [X]× J_r)
+        pose = np.concatenate([dphi, A[mv]], axis=2)
+        intr = [(xn * rad[:, None])[:, :, None]]  # d / d f
+        if self.fit_pp:
+            intr.append(np.broadcast_to(np.eye(2), (len(z), 2, 2)))
+        if self.n_k:
+            intr.append((f[:, None] * xn * r2[:, None])[:, :, None])
+        if self.n_k == 2:
+            intr.append((f[:, None] * xn * (r2 * r2)[:, None])[:, :, None])
+        intr = np.concatenate(intr, axis=2)
+        # wand frame: X = centre ± L/2 · unit(d0 + a e1 + b e2)
+        wd = blocks[2][0]
+        j = pt[wd] // 2
+        sign = np.where(pt[wd] % 2 == 1, 1.0, -1.0)
+        ab = self.fr_ab(x)[j]
+        v = self.d0[j] + ab[:, :1] * self.e1[j] + ab[:, 1:] * self.e2[j]
+        dn = d[j]
+        proj = (np.eye(3) - dn[:, :, None] * dn[:, None, :]) / np.linalg.norm(v, axis=1)[
+            :, None, None
+        ]
+        s = (sign * self.half)[:, None, None]
+        dX = s * (proj @ np.stack([self.e1[j], self.e2[j]], axis=2))  # (m, 3, 2)
+        frame = np.concatenate([B[wd], B[wd] @ dX], axis=2)
+        return self._sparse([pose, intr, frame, B[blocks[3][0]]])
+
+    def fr_ab(self, x) -> np.ndarray:
+        """(n_wand, 2) tangent-plane coordinates (a, b) of the wand directions in x."""
+        return x[self.off_fr : self.off_bg].reshape(self.n_wand, 5)[:, 3:]
 
     def solve(self, opts: WandOptions, f_scale: float):
         res = least_squares(
             self.residuals,
             self.x0,
-            jac_sparsity=self.sparsity(),
+            jac=self.jacobian,
             method="trf",
             loss=opts.loss,
             f_scale=f_scale,
