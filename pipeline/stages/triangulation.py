@@ -79,18 +79,28 @@ def dltdv_texts(xyz: np.ndarray, residual_px: np.ndarray) -> dict[str, str]:
     """DLTdv 8's xyzpts.csv and xyzres.csv of (F, P, 3) points and (F, P) residuals.
 
     Headers ``pt1_X,pt1_Y,pt1_Z,…`` and ``pt1_dltres,…`` in point order, one row per frame,
-    ``NaN`` where missing (as DLTdv writes); floats at full (round-trip) precision.
+    ``NaN`` where missing (as DLTdv writes); floats in their shortest round-trip form
+    (pyarrow's CSV writer: ``100`` for 100.0, ``1e-05`` as ``0.00001``).
     """
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
     F, P, _ = xyz.shape
-    pts = pd.DataFrame(
-        xyz.reshape(F, 3 * P), columns=[f"pt{p}_{a}" for p in range(1, P + 1) for a in "XYZ"]
-    )
-    res = pd.DataFrame(
-        residual_px.reshape(F, P), columns=[f"pt{p}_dltres" for p in range(1, P + 1)]
-    )
+
+    def text(values: np.ndarray, names: list[str]) -> str:
+        table = pa.table([pa.array(v, from_pandas=True) for v in values.T], names=names)
+        out = pa.BufferOutputStream()
+        opts = pacsv.WriteOptions(
+            null_string="NaN", quoting_style="none", quoting_header="none", eol="\n"
+        )
+        pacsv.write_csv(table, out, opts)
+        return out.getvalue().to_pybytes().decode()
+
     return {
-        "xyzpts.csv": pts.to_csv(index=False, na_rep="NaN", lineterminator="\n"),
-        "xyzres.csv": res.to_csv(index=False, na_rep="NaN", lineterminator="\n"),
+        "xyzpts.csv": text(
+            xyz.reshape(F, 3 * P), [f"pt{p}_{a}" for p in range(1, P + 1) for a in "XYZ"]
+        ),
+        "xyzres.csv": text(residual_px.reshape(F, P), [f"pt{p}_dltres" for p in range(1, P + 1)]),
     }
 
 
