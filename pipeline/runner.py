@@ -26,7 +26,7 @@ import json
 import platform
 import sys
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from importlib import metadata
@@ -399,6 +399,62 @@ def _run_trial(
                 out_dir.rmdir()
 
 
+def _keyed(
+    config: TrialConfig, plan: Iterable[Stage], hashes: Mapping[str, str]
+) -> Iterator[tuple[Stage, dict[str, Any], str | None, dict[str, str], str]]:
+    """(stage, params, skip reason or None, input hashes, key) of each planned stage, in
+    order; hashes : sha256 of the trial's input files by their trial-relative name."""
+    keys: dict[str, str] = {}
+    common = {"trial": config.name, "units": config.units}
+    for stage in plan:
+        params = stage.params(config)
+        ins = {config.rel(p): hashes.get(config.rel(p), "missing") for p in stage.inputs(config)}
+        key = stage_key(stage, params, ins, {r: keys.get(r, "") for r in stage.requires}, common)
+        keys[stage.name] = key
+        yield stage, params, stage.skip(config), ins, key
+
+
+def _reusable(out_dir: Path, stage: Stage, key: str, old: Mapping[str, Any] | None) -> bool:
+    """Whether the last run's entry of the stage stands for this run's result."""
+    return (
+        old is not None
+        and old.get("key") == key
+        and old.get("status") in ("run", "reused")
+        and set(old["outputs"]) == set(stage.outputs)
+        and _outputs_intact(out_dir, old)
+    )
+
+
+def up_to_date(
+    config: TrialConfig, registry: Mapping[str, Stage], out_dir: Path | None = None
+) -> dict[str, Any] | None:
+    """The last manifest when ``run_trial(config, registry, out_dir)`` would reuse (or skip)
+    every stage and change no file, else None.
+
+    A cheap look (input and output hashes, no validation, no lock) for batch drivers, which
+    need not start a worker for such a trial. Only a run by the same dfpipe version counts:
+    a newer one may check the inputs differently.
+    """
+    out_dir = output_folder(config.root, out_dir)
+    man = _load_manifest(out_dir, registry)
+    versions = man.get("versions")
+    if not isinstance(versions, dict) or versions.get("dfpipe") != __version__:
+        return None
+    previous = {e["name"]: e for e in man.get("stages", [])}
+    hashes = {config.rel(p): file_sha256(p) for p in config.input_files() if p.exists()}
+    plan = resolve_stages(registry, None)
+    if set(previous) != {st.name for st in plan}:
+        return None
+    for stage, _params, reason, _ins, key in _keyed(config, plan, hashes):
+        old = previous[stage.name]
+        if reason is not None:
+            if old.get("status") != "skipped" or old.get("key") != key or old.get("outputs"):
+                return None
+        elif not _reusable(out_dir, stage, key, old):
+            return None
+    return man
+
+
 def _transaction(
     config: TrialConfig,
     registry: Mapping[str, Stage],
@@ -427,13 +483,8 @@ def _transaction(
     entries: dict[str, dict[str, Any]] = {}
     sources: dict[str, tuple[Path, str]] = {}  # table → (file, sha256) for ctx.table
     remove: set[str] = set()  # outputs of the last run that no longer follow from the trial
-    common = {"trial": config.name, "units": config.units}
     t_all = time.perf_counter()
-    for stage in plan:
-        params = stage.params(config)
-        reason = stage.skip(config)
-        ins = {config.rel(p): hashes.get(config.rel(p), "missing") for p in stage.inputs(config)}
-        key = stage_key(stage, params, ins, {r: keys.get(r, "") for r in stage.requires}, common)
+    for stage, params, reason, ins, key in _keyed(config, plan, hashes):
         keys[stage.name] = key
         entry: dict[str, Any] = {"name": stage.name, "key": key, "params": params, "inputs": ins}
         old = previous.get(stage.name)
@@ -442,14 +493,7 @@ def _transaction(
             remove.update((old or {}).get("outputs", []))
             entry.update(status="skipped", reason=reason, outputs=[])
             log(f"{stage.name}: skipped ({reason})")
-        elif (
-            not (force and stage.name in requested)
-            and old is not None
-            and old.get("key") == key
-            and old.get("status") in ("run", "reused")
-            and set(old["outputs"]) == set(stage.outputs)
-            and _outputs_intact(out_dir, old)
-        ):
+        elif not (force and stage.name in requested) and _reusable(out_dir, stage, key, old):
             entry = {**old, "status": "reused"}
             for n in old["outputs"]:
                 sources[n] = (out_dir / n, old["output_hashes"][n])

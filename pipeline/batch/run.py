@@ -3,7 +3,8 @@
 Each trial runs in its own output folder (TRIAL/dfpipe, reused when up to date) in a
 worker — a local process pool by default, or Dask (a ``LocalCluster``, or an existing
 scheduler) — which then copies its tables into the dataset's partitions (``dataset.py``).
-The parent finds the trials, refuses duplicate names before anything runs, reports
+The parent finds the trials, refuses duplicate names before anything runs, makes the rows
+of trials that need no work itself (``reused_row``: no worker starts for them), reports
 progress, removes the partitions of trials that failed or are no longer in the batch, and
 writes ``trials.parquet``. A failing trial is recorded with its error; the others go on.
 """
@@ -129,6 +130,51 @@ def process_trial(trial: str, dataset: str, previous: dict[str, str]) -> dict[st
             if tb:
                 msg += f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno})"
         row.update(status="failed", error=msg)
+    row["seconds"] = round(time.perf_counter() - t0, 3)
+    return row
+
+
+def reused_row(trial: str, dataset: str, previous: dict[str, str]) -> dict[str, Any] | None:
+    """The trials.parquet row of a trial that needs no work, or None.
+
+    No work: ``run_trial`` would reuse every stage (``runner.up_to_date``) and each of
+    its tables is the one its partition was copied from (``previous``: table → sha256,
+    with the partition still there). Looked at in the parent, so a rerun of a finished
+    batch starts no worker; anything unreadable or odd means "not known": the worker
+    decides, and words any error.
+    """
+    from ..config import load_trial
+    from ..runner import up_to_date
+    from ..stages import REGISTRY
+
+    t0 = time.perf_counter()
+    try:
+        cfg = load_trial(trial)
+        man = up_to_date(cfg, REGISTRY)
+        if man is None:
+            return None
+        out_dir = cfg.root / "dfpipe"
+        hashes = {}
+        for e in man["stages"]:
+            hashes.update(e.get("output_hashes", {}))
+        tables = {t: hashes.get(f"{t}.parquet") for t in dset.TABLES}
+        tables = {t: h for t, h in tables.items() if h is not None}
+        if tables != previous:
+            return None
+        if not all(dset.partition_path(Path(dataset), t, cfg.name).is_file() for t in tables):
+            return None
+        row = {
+            "trial": cfg.name,
+            "path": str(trial),
+            "dfpipe_version": __version__,
+            "fps": float(cfg.fps),
+            "status": "reused",
+            "n_frames": _n_frames(out_dir),
+            "wingbeat_hz": _wingbeat_hz(man),
+            "_sources": tables,
+        }
+    except Exception:  # any doubt: the worker runs the trial and says why
+        return None
     row["seconds"] = round(time.perf_counter() - t0, 3)
     return row
 
@@ -261,12 +307,20 @@ def run_batch(
     ]
     progress = _Progress(len(tasks), log)
     log(f"batch: {len(tasks)} trials → {dataset}")
+    rows, todo = [], []
+    for args in tasks:  # up-to-date trials need no worker (their rows are made here)
+        row = reused_row(*args)
+        if row is None:
+            todo.append(args)
+        else:
+            rows.append(row)
+            progress(row)
     old = _cap_threads()
     try:
-        if dask or scheduler:
-            rows = _dask(jobs, scheduler, tasks, progress)
-        else:
-            rows = _pool(jobs, tasks, progress)
+        if todo and (dask or scheduler):
+            rows += _dask(jobs, scheduler, todo, progress)
+        elif todo:
+            rows += _pool(jobs, todo, progress)
     finally:
         _restore(old)
     order = {n: i for i, n in enumerate(by_name)}

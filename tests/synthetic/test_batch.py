@@ -12,8 +12,8 @@ dropped trials are removed. The time of the rerun against the first run is a ben
 
 from __future__ import annotations
 
-import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -87,16 +87,35 @@ def test_batch_of_20_two_broken(season):
 
 @pytest.mark.slow
 def test_rerun_reuses_everything(season):
-    trials, ds, _first, _ = season
-    before = {p: p.stat().st_mtime_ns for p in ds.glob("*/trial=*/part-0.parquet")}
+    # The parent finds the 18 good trials up to date (runner.up_to_date) and makes their
+    # rows itself: no worker, no trial folder or partition touched; the 2 broken ones go
+    # to a worker and fail again.
+    trials, ds, first, _ = season
+    files = [*ds.glob("*/trial=*/part-0.parquet"), *trials.glob("*/dfpipe/*")]
+    before = {p: p.stat().st_mtime_ns for p in files}
     again = run_batch([trials], ds, jobs=2, log=lambda m: None)
     assert sorted(r["status"] for r in again.rows) == ["failed"] * 2 + ["reused"] * 18
+    assert {p: p.stat().st_mtime_ns for p in files} == before  # nothing rewritten
+    first_rows = {r["trial"]: r for r in first.rows}
     for r in again.rows:
+        old = first_rows[r["trial"]]
         if r["status"] == "reused":
-            man = json.loads((trials / r["path"] / "dfpipe" / "manifest.json").read_text())
-            assert {e["status"] for e in man["stages"]} <= {"reused", "skipped"}
-    after = {p: p.stat().st_mtime_ns for p in ds.glob("*/trial=*/part-0.parquet")}
-    assert after == before  # no partition rewritten
+            for k in ("path", "fps", "n_frames", "wingbeat_hz"):
+                assert r[k] == old[k], k
+        else:
+            assert r["error"] == old["error"]
+    # an edited trial is run again, the others still reused
+    tracks = trials / "flight-03" / "tracks_xypts.csv"
+    lines = tracks.read_text().splitlines()
+    row = lines[40].split(",")
+    j = next(j for j, c in enumerate(row) if c)
+    row[j] = repr(float(row[j]) + 0.01)  # a hundredth of a pixel
+    lines[40] = ",".join(row)
+    tracks.write_text("\n".join(lines) + "\n")
+    third = run_batch([trials], ds, jobs=1, log=lambda m: None)
+    status = {Path(r["path"]).name: r["status"] for r in third.rows}
+    assert status.pop("flight-03") == "ok"
+    assert sorted(status.values()) == ["failed"] * 2 + ["reused"] * 17
 
 
 @pytest.mark.slow

@@ -157,3 +157,43 @@ def test_an_empty_stage_list_is_an_error(tmp_path):
     write_dlt_trial(tmp_path)
     with pytest.raises(TrialError, match="no stage named"):
         run_trial(load_trial(tmp_path), REGISTRY, stages=[], log=_quiet)
+
+
+def test_up_to_date_is_what_the_next_run_would_find(tmp_path):
+    # up_to_date (batch drivers' look before starting a worker) says "nothing to do"
+    # exactly when run_trial would reuse every stage.
+    from dfpipe.pipeline import runner
+    from dfpipe.pipeline.runner import up_to_date
+
+    write_dlt_trial(tmp_path)
+    cfg = load_trial(tmp_path)
+    assert up_to_date(cfg, REGISTRY) is None  # never run
+    run_trial(cfg, REGISTRY, log=_quiet)
+    man = up_to_date(cfg, REGISTRY)
+    assert man is not None and set(_statuses(man).values()) <= {"run", "skipped"}
+    assert set(_statuses(run_trial(cfg, REGISTRY, log=_quiet)).values()) <= {"reused", "skipped"}
+    assert up_to_date(cfg, REGISTRY) is not None
+
+    def changes(edit) -> bool:
+        edit()
+        verdict = up_to_date(load_trial(tmp_path), REGISTRY) is None
+        statuses = _statuses(run_trial(load_trial(tmp_path), REGISTRY, log=_quiet))
+        assert verdict == any(s == "run" for s in statuses.values())
+        assert up_to_date(load_trial(tmp_path), REGISTRY) is not None  # settled again
+        return verdict
+
+    tracks = tmp_path / "tracks_xypts.csv"
+    lines = tracks.read_text().splitlines()
+    lines[3] = lines[3].replace(lines[3].split(",")[0], "321.5", 1)
+    assert changes(lambda: tracks.write_text("\n".join(lines) + "\n"))  # an input edited
+    toml = tmp_path / "trial.toml"
+    assert changes(lambda: toml.write_text(toml.read_text().replace('units = "mm"', 'units = "m"')))
+    assert changes(lambda: (tmp_path / "dfpipe" / "points3d.parquet").unlink())  # output lost
+    assert not changes(lambda: tracks.touch())  # a new time, the same bytes
+    pts = tmp_path / "dfpipe" / "points3d.parquet"
+    pts.write_bytes(pts.read_bytes()[:-8] + b"\0" * 8)  # an output damaged
+    assert up_to_date(load_trial(tmp_path), REGISTRY) is None
+    run_trial(load_trial(tmp_path), REGISTRY, log=_quiet)
+    man_path = tmp_path / "dfpipe" / "manifest.json"
+    man_path.write_text(man_path.read_text().replace(runner.__version__, "0.0.0-other"))
+    assert up_to_date(load_trial(tmp_path), REGISTRY) is None  # run by another dfpipe
