@@ -37,6 +37,7 @@ from .body import gated_omega
 from .euler import omega_from_euler, zyx_to_matrix
 from .harmonic import HARMONICS, WINDOWS_WINGBEATS, choose_each, harmonic_smooth
 from .io import write_table
+from .parallel import default_jobs
 from .smoothing import lowess
 
 __all__ = [
@@ -442,22 +443,58 @@ def _table_rows(table: str, pct: float, table_index: int, motions, cfg: BenchCon
     return rows
 
 
-def run_tables(cfg: BenchConfig = BenchConfig(), *, log: Callable[[str], None] | None = None):
+_MOTIONS: dict[tuple[int, str], Motion] = {}
+
+
+def _motion(m: int, cfg: BenchConfig) -> Motion:
+    """Motion m, built once per process and configuration (a worker reuses it across
+    tables; a configuration is known by its repr, as it holds a dict)."""
+    key = (m, repr(cfg))
+    if key not in _MOTIONS:
+        if len(_MOTIONS) >= 5:
+            _MOTIONS.clear()
+        _MOTIONS[key] = make_motion(m, cfg)
+    return _MOTIONS[key]
+
+
+def _cell_rows(cfg: BenchConfig, ti: int, m: int) -> list:
+    """The rows of table ``ti`` (its position in ``cfg.noise_pct``) for motion m."""
+    table, pct = list(cfg.noise_pct.items())[ti]
+    return _table_rows(table, pct, ti, [_motion(m, cfg)], cfg)
+
+
+def run_tables(
+    cfg: BenchConfig = BenchConfig(),
+    *,
+    log: Callable[[str], None] | None = None,
+    jobs: int = 1,
+):
     """Every table × reference × motion × method × axis as a DataFrame (see the module doc).
 
     Noise is drawn per (table, motion) from ``np.random.default_rng([seed, table, motion])``
     (table: its position in ``cfg.noise_pct``). The noise-free table has one repeat: it is
-    deterministic.
+    deterministic. jobs : worker processes (``parallel.process_pool``) over the (table,
+    motion) cells; the result does not depend on it (each cell draws its own noise).
     """
-    motions = [make_motion(m, cfg) for m in range(1, 6)]
-    rows = []
-    for ti, (table, pct) in enumerate(cfg.noise_pct.items()):
-        t0 = time.perf_counter()
-        rows += _table_rows(table, pct, ti, motions, cfg)
-        if log:
+    cells = [(ti, m) for ti in range(len(cfg.noise_pct)) for m in range(1, 6)]
+    t0 = time.perf_counter()
+    if jobs <= 1:
+        done = {c: _cell_rows(cfg, *c) for c in cells}
+    else:
+        from .parallel import process_pool
+
+        with process_pool(jobs) as pool:
+            # the costly (noisy) cells first, so that the last ones to finish are short
+            order = sorted(cells, key=lambda c: -list(cfg.noise_pct.values())[c[0]])
+            futures = {c: pool.submit(_cell_rows, cfg, *c) for c in order}
+            done = {c: futures[c].result() for c in cells}
+    if log:
+        for table, pct in cfg.noise_pct.items():
             n = 1 if pct == 0 else cfg.repeats
-            log(f"table {table}: {n} repeat(s), noise ±{pct:g} %, {time.perf_counter() - t0:.1f} s")
-    df = pd.DataFrame(rows)
+            log(f"table {table}: {n} repeat(s), noise ±{pct:g} %")
+        log(f"{len(cells)} table × motion cells in {time.perf_counter() - t0:.1f} s "
+            f"({jobs} process{'es' if jobs > 1 else ''})")  # fmt: skip
+    df = pd.DataFrame([row for c in cells for row in done[c]])
     df["window"] = df["window"].astype("Int64")
     df["published_pct"] = df["published_pct"].astype("float64")
     return df
@@ -693,7 +730,11 @@ def run_bench(args: argparse.Namespace) -> int:
         return 2
     cfg = replace(BenchConfig(), repeats=int(args.repeats), seed=int(args.seed))
     t0 = time.perf_counter()
-    df = run_tables(cfg, log=lambda msg: print(msg, file=sys.stderr))
+    jobs = default_jobs() if args.jobs is None else int(args.jobs)
+    if jobs < 1:
+        print("dfpipe: error: --jobs must be at least 1", file=sys.stderr)
+        return 2
+    df = run_tables(cfg, log=lambda msg: print(msg, file=sys.stderr), jobs=jobs)
     elapsed = time.perf_counter() - t0
     print(format_report(df))
     out = Path(args.out)

@@ -7,7 +7,7 @@
     dfpipe report TRIAL [--out DIR]
     dfpipe overlay TRIAL --camera NAME --video FILE [--frames a:b] --out FILE
     dfpipe synth OUT [--preset small-arena|large-arena] [--seed N] [...]
-    dfpipe bench angular-velocity [--repeats 500] [--seed N] [--out DIR]
+    dfpipe bench angular-velocity [--repeats 500] [--seed N] [--out DIR] [--jobs N]
     dfpipe batch TRIALS... --out DATASET [--jobs N] [--dask | --scheduler ADDRESS]
     dfpipe summarize DATASET
 
@@ -399,6 +399,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--seed", type=int, default=0, help="random seed of the marker noise")
     b.add_argument("--out", default="bench-out", help="folder for angular_velocity.parquet")
+    b.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        help="worker processes (default: one per core); the numbers do not depend on it",
+    )
     b.set_defaults(func=_cmd_bench)
 
     bt = sub.add_parser(

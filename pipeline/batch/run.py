@@ -11,25 +11,21 @@ writes ``trials.parquet``. A failing trial is recorded with its error; the other
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 import traceback
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from .. import __version__
 from ..errors import TrialError
+from ..parallel import capped_threads, process_pool
 from . import dataset as dset
 
 __all__ = ["BatchResult", "find_trials", "run_batch"]
-
-#: Thread pools of the numeric libraries, capped in workers: N processes × N threads each
-#: would oversubscribe the cores.
-THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 @dataclass(frozen=True)
@@ -179,23 +175,6 @@ def reused_row(trial: str, dataset: str, previous: dict[str, str]) -> dict[str, 
     return row
 
 
-def _cap_threads() -> dict[str, str | None]:
-    """Set the thread caps in this process's environment (inherited by workers started
-    after) → the previous values, to restore."""
-    old = {k: os.environ.get(k) for k in THREAD_VARS}
-    for k in THREAD_VARS:
-        os.environ[k] = "1"
-    return old
-
-
-def _restore(old: dict[str, str | None]) -> None:
-    for k, v in old.items():
-        if v is None:
-            os.environ.pop(k, None)
-        else:
-            os.environ[k] = v
-
-
 class _Progress:
     """done / failed / left on stderr, one line per finished trial."""
 
@@ -216,18 +195,13 @@ class _Progress:
 
 
 def _pool(jobs, tasks, progress) -> list[dict[str, Any]]:
-    import multiprocessing
-
     rows = []
     if jobs == 1:
         for args in tasks:
             rows.append(process_trial(*args))
             progress(rows[-1])
         return rows
-    # spawn: fresh interpreters read the thread caps when they import numpy (a forked
-    # child would inherit the parent's already-started BLAS threads).
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as ex:
+    with process_pool(jobs) as ex:
         pending = {ex.submit(process_trial, *a) for a in tasks}
         while pending:
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)
@@ -315,14 +289,11 @@ def run_batch(
         else:
             rows.append(row)
             progress(row)
-    old = _cap_threads()
-    try:
+    with capped_threads():  # Dask's workers too
         if todo and (dask or scheduler):
             rows += _dask(jobs, scheduler, todo, progress)
         elif todo:
             rows += _pool(jobs, todo, progress)
-    finally:
-        _restore(old)
     order = {n: i for i, n in enumerate(by_name)}
     rows.sort(key=lambda r: order.get(r["trial"], len(order)))
     new_state: dict[str, Any] = {}

@@ -209,3 +209,13 @@ def test_full_benchmark_500_repeats(tmp_path, capsys):
     # widest spread, up to 8 points), well inside the margins above
     d = df[(df.table == "4.2") & (df.reference == "true")]
     assert (d.error_pct_std / np.sqrt(500) < 0.5).all()
+
+
+@pytest.mark.slow
+def test_worker_processes_give_the_same_table():
+    # Each (table, motion) cell draws its own noise: two workers give the numbers one does
+    # (to rounding: the workers' BLAS runs single-threaded, this process's may not).
+    cfg = replace(CFG, noise_pct={"4.1": 0.0, "4.2": 5.0}, repeats=4)
+    one = run_tables(cfg)
+    two = run_tables(cfg, jobs=2)
+    pd.testing.assert_frame_equal(one, two, check_exact=False, rtol=1e-9, atol=1e-9)

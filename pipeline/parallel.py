@@ -1,0 +1,57 @@
+"""Worker processes for independent jobs (batch trials, benchmark cells).
+
+Workers are started with ``spawn``: fresh interpreters that read the thread caps when they
+import numpy (a forked child would inherit the parent's already-started BLAS threads, and
+forking a process that runs threads is unsafe). The numeric libraries' own thread pools
+are capped at one thread per worker: N processes × N threads each would oversubscribe the
+cores.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Iterator
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
+
+__all__ = ["THREAD_VARS", "capped_threads", "default_jobs", "process_pool"]
+
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def default_jobs() -> int:
+    """The cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+@contextmanager
+def capped_threads() -> Iterator[None]:
+    """Within the block, this process's environment caps the numeric thread pools at one
+    thread (workers started inside inherit it); the previous values come back after."""
+    old = {k: os.environ.get(k) for k in THREAD_VARS}
+    for k in THREAD_VARS:
+        os.environ[k] = "1"
+    try:
+        yield
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+@contextmanager
+def process_pool(jobs: int) -> Iterator[ProcessPoolExecutor]:
+    """A pool of ``jobs`` spawned workers with capped thread pools."""
+    with (
+        capped_threads(),
+        ProcessPoolExecutor(
+            max_workers=jobs, mp_context=multiprocessing.get_context("spawn")
+        ) as pool,
+    ):
+        yield pool
