@@ -158,10 +158,11 @@ def write_table(
     return hashlib.sha256(data).hexdigest()
 
 
-def read_verified(path: str | Path, sha256: str) -> pd.DataFrame:
+def read_verified(path: str | Path, sha256: str, columns: list[str] | None = None) -> pd.DataFrame:
     """A table dfpipe wrote, parsed from the very bytes whose hash is checked against
     ``sha256`` (the manifest's): a file replaced since it was recorded is an error, never
-    silently another run's table. Symlinks and special files are refused unopened."""
+    silently another run's table. Symlinks and special files are refused unopened.
+    columns : only these (default: all)."""
     path = Path(path)
     size = regular_size(path)
     if size is None or size > MAX_TABLE_BYTES:
@@ -176,16 +177,17 @@ def read_verified(path: str | Path, sha256: str) -> pd.DataFrame:
             path, None, "changed since the manifest recorded it (another program?): run again"
         )
     try:
-        return pd.read_parquet(io.BytesIO(data))
+        return pd.read_parquet(io.BytesIO(data), columns=columns)
     except (OSError, pa.ArrowException) as exc:
         raise TrialError(path, None, f"not a readable Parquet file: {exc}") from exc
 
 
-def read_table(path: str | Path) -> pd.DataFrame:
-    """Read a table dfpipe wrote; a missing or unreadable file names itself."""
+def read_table(path: str | Path, columns: list[str] | None = None) -> pd.DataFrame:
+    """Read a table dfpipe wrote (only ``columns``, default all); a missing or unreadable
+    file names itself."""
     path = Path(path)
     try:
-        return pd.read_parquet(path)
+        return pd.read_parquet(path, columns=columns)
     except FileNotFoundError as exc:
         raise TrialError(path, None, "file not found (run the stage that writes it)") from exc
     except (OSError, pa.ArrowException) as exc:

@@ -88,20 +88,26 @@ class Context:
     # table → (file, sha256): the runner's record of this run's upstream tables (staged or
     # reused); None reads ``out_dir`` by name (library use outside a run).
     sources: Mapping[str, tuple[Path, str]] | None = None
-    _cache: dict[str, pd.DataFrame] = field(default_factory=dict)
+    _cache: dict[tuple[str, tuple[str, ...] | None], pd.DataFrame] = field(default_factory=dict)
 
-    def table(self, name: str) -> pd.DataFrame:
+    def table(self, name: str, columns: Iterable[str] | None = None) -> pd.DataFrame:
         """An upstream stage's output table (read once, then cached). In a run it is parsed
         from bytes checked against the hash recorded when it was written or reused, so it
-        is the table the manifest names, never one another process put there since."""
-        if name not in self._cache:
+        is the table the manifest names, never one another process put there since.
+
+        columns : only these (a stage that needs the numbers of points3d need not hold its
+        millions of marker names).
+        """
+        key = (name, None if columns is None else tuple(columns))
+        if key not in self._cache:
+            cols = None if key[1] is None else list(key[1])
             if self.sources is None:
-                self._cache[name] = read_table(self.out_dir / name)
+                self._cache[key] = read_table(self.out_dir / name, columns=cols)
             elif name not in self.sources:
                 raise TrialError(self.out_dir / name, None, "not written by an upstream stage")
             else:
-                self._cache[name] = read_verified(*self.sources[name])
-        return self._cache[name]
+                self._cache[key] = read_verified(*self.sources[name], columns=cols)
+        return self._cache[key]
 
     def warn(self, msg: str) -> None:
         self.warnings.append(msg)

@@ -102,6 +102,10 @@ def _units(length: str) -> dict[str, str]:
     }
 
 
+POINT_COLUMNS = ("frame", "time_s", "point", "x", "y", "z")
+"""The columns of points3d.parquet that ``points_array`` needs."""
+
+
 def points_array(df: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """points3d.parquet (frame × marker rows) → frames (F,), time_s (F,), xyz (F, P, 3).
 
@@ -178,7 +182,7 @@ def _com(ctx: Context, template: Template) -> tuple[np.ndarray | None, ComFit | 
 def measure(ctx: Context) -> Measured:
     """The raw pose of every flight frame (no smoothing), from the trial and points3d."""
     cfg = ctx.config
-    frames, time_s, pts = points_array(ctx.table("points3d.parquet"))
+    frames, time_s, pts = points_array(ctx.table("points3d.parquet", POINT_COLUMNS))
     yframe = pts[:, np.array(cfg.yframe) - 1]
     template = _template(ctx)
     com_yframe, com_fit = _com(ctx, template)

@@ -197,3 +197,22 @@ def test_up_to_date_is_what_the_next_run_would_find(tmp_path):
     man_path = tmp_path / "dfpipe" / "manifest.json"
     man_path.write_text(man_path.read_text().replace(runner.__version__, "0.0.0-other"))
     assert up_to_date(load_trial(tmp_path), REGISTRY) is None  # run by another dfpipe
+
+
+def test_a_stage_reads_only_the_columns_it_asks_for(tmp_path):
+    from dfpipe.pipeline.io import file_sha256
+    from dfpipe.pipeline.runner import Context
+
+    write_dlt_trial(tmp_path)
+    cfg = load_trial(tmp_path)
+    run_trial(cfg, REGISTRY, log=_quiet)
+    path = tmp_path / "dfpipe" / "points3d.parquet"
+    ctx = Context(cfg, path.parent, _quiet, sources={path.name: (path, file_sha256(path))})
+    full = ctx.table(path.name)
+    part = ctx.table(path.name, ("frame", "point", "x"))
+    assert list(part.columns) == ["frame", "point", "x"]
+    pd.testing.assert_frame_equal(part, full[["frame", "point", "x"]])
+    assert ctx.table(path.name, ("frame", "point", "x")) is part  # cached per column set
+    stale = Context(cfg, path.parent, _quiet, sources={path.name: (path, "0" * 64)})
+    with pytest.raises(TrialError, match="changed since the manifest recorded it"):
+        stale.table(path.name, ("x",))
