@@ -1,4 +1,5 @@
-"""Worker processes for independent jobs (batch trials, benchmark cells).
+"""Worker processes for independent jobs (batch trials, benchmark cells), and threads for
+work that runs outside the GIL (pyarrow's CSV reader and writer).
 
 Workers are started with ``spawn``: fresh interpreters that read the thread caps when they
 import numpy (a forked child would inherit the parent's already-started BLAS threads, and
@@ -11,11 +12,15 @@ from __future__ import annotations
 
 import multiprocessing
 import os
-from collections.abc import Iterator
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from contextlib import contextmanager
+from typing import TypeVar
 
-__all__ = ["THREAD_VARS", "capped_threads", "default_jobs", "process_pool"]
+__all__ = ["THREAD_VARS", "capped_threads", "default_jobs", "process_pool", "thread_map"]
+
+T = TypeVar("T")
+U = TypeVar("U")
 
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
@@ -55,3 +60,17 @@ def process_pool(jobs: int) -> Iterator[ProcessPoolExecutor]:
         ) as pool,
     ):
         yield pool
+
+
+def thread_map(fn: Callable[[U], T], items: Sequence[U]) -> list[T]:
+    """``[fn(x) for x in items]``, in at most one thread per core.
+
+    For work that runs outside the GIL (pyarrow's parser, numpy's copies). The first
+    failing item, in the order of ``items``, raises its error, as the loop would.
+    """
+    workers = min(len(items), default_jobs())
+    if workers <= 1:
+        return [fn(x) for x in items]
+    with ThreadPoolExecutor(workers) as pool:
+        futures = [pool.submit(fn, x) for x in items]
+    return [f.result() for f in futures]

@@ -74,7 +74,7 @@ class StageResult:
     # Values the stage settled (e.g. an estimated wingbeat frequency): stored with the
     # tables' parameters and in the manifest.
     params: dict[str, Any] = field(default_factory=dict)
-    texts: dict[str, str] = field(default_factory=dict)
+    texts: dict[str, str | bytes] = field(default_factory=dict)  # str: written as UTF-8
 
 
 @dataclass
@@ -318,7 +318,7 @@ def _run_stage(
         )
     hashes: dict[str, str] = {}
     for name, text in result.texts.items():
-        data = text.encode()
+        data = text.encode() if isinstance(text, str) else text
         with atomic_write(staging.path(name)) as tmp:
             tmp.write_bytes(data)
         hashes[name] = hashlib.sha256(data).hexdigest()

@@ -12,24 +12,23 @@ Cached arrays are made read-only, so that a caller cannot change what the next o
 
 from __future__ import annotations
 
-import os
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Hashable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
 
-__all__ = ["MAX_ENTRIES", "memo", "memo_all", "parse_once", "thread_map"]
+from ..parallel import thread_map
+
+__all__ = ["MAX_ENTRIES", "memo", "memo_all", "parse_once"]
 
 MAX_ENTRIES = 32
 """Parsed files kept at most (a trial names about ten; a DeepLabCut trial one per camera)."""
 
 T = TypeVar("T")
-U = TypeVar("U")
 
 _state = threading.local()
 
@@ -117,17 +116,3 @@ def memo_all(kind: str, paths: Sequence[Path], read: Callable[[Path], T]) -> lis
             while len(store) > MAX_ENTRIES:
                 store.popitem(last=False)
     return [fresh[i] if i in fresh else got[i] for i in range(len(paths))]
-
-
-def thread_map(fn: Callable[[U], T], items: Sequence[U]) -> list[T]:
-    """``[fn(x) for x in items]``, in at most one thread per core.
-
-    For work that runs outside the GIL (pyarrow's parser, numpy's copies). The first
-    failing item, in the order of ``items``, raises its error, as the loop would.
-    """
-    workers = min(len(items), os.cpu_count() or 1)
-    if workers <= 1:
-        return [fn(x) for x in items]
-    with ThreadPoolExecutor(workers) as pool:
-        futures = [pool.submit(fn, x) for x in items]
-    return [f.result() for f in futures]

@@ -30,7 +30,8 @@ import pandas as pd
 
 from .. import pointfiles as pf
 from ..errors import TrialError
-from .cache import memo, memo_all, thread_map
+from ..parallel import thread_map
+from .cache import memo, memo_all
 
 __all__ = ["DlcCamera", "read", "read_all", "read_header"]
 

@@ -17,6 +17,7 @@ from dfpipe.calibration.triangulate import AUTO, AUTO_FLOOR_PX, AUTO_K
 from ..config import TrialConfig
 from ..formats import read_tracks, source, track_files
 from ..formats.dltdv import read_xypts, read_xyz
+from ..parallel import thread_map
 from ..runner import Context, Stage, StageResult, Table
 from .calibration import load_rig
 
@@ -75,33 +76,46 @@ def _gap_warnings(ctx: Context, seen: np.ndarray, names: list[str], limit: int =
         ctx.warn(f"… and {count - limit} more markers with gaps")
 
 
-def dltdv_texts(xyz: np.ndarray, residual_px: np.ndarray) -> dict[str, str]:
+def dltdv_texts(xyz: np.ndarray, residual_px: np.ndarray) -> dict[str, bytes]:
     """DLTdv 8's xyzpts.csv and xyzres.csv of (F, P, 3) points and (F, P) residuals.
 
     Headers ``pt1_X,pt1_Y,pt1_Z,…`` and ``pt1_dltres,…`` in point order, one row per frame,
     ``NaN`` where missing (as DLTdv writes); floats in their shortest round-trip form
-    (pyarrow's CSV writer: ``100`` for 100.0, ``1e-05`` as ``0.00001``).
+    (pyarrow's CSV writer: ``100`` for 100.0, ``1e-05`` as ``0.00001``). Blocks of rows
+    are formatted in threads (the writer releases the GIL): 100,000 frames × 39 points
+    are 220 MB of text.
     """
+    F, P, _ = xyz.shape
+    return {
+        "xyzpts.csv": _csv_bytes(
+            xyz.reshape(F, 3 * P), [f"pt{p}_{a}" for p in range(1, P + 1) for a in "XYZ"]
+        ),
+        "xyzres.csv": _csv_bytes(
+            residual_px.reshape(F, P), [f"pt{p}_dltres" for p in range(1, P + 1)]
+        ),
+    }
+
+
+def _csv_bytes(values: np.ndarray, names: list[str], block: int = 16_384) -> bytes:
+    """(R, K) floats → CSV bytes with header ``names``, NaN written as ``NaN``."""
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
-    F, P, _ = xyz.shape
-
-    def text(values: np.ndarray, names: list[str]) -> str:
-        table = pa.table([pa.array(v, from_pandas=True) for v in values.T], names=names)
+    def text(start: int) -> bytes:
+        part = values[start : start + block]
+        table = pa.table([pa.array(v, from_pandas=True) for v in part.T], names=names)
         out = pa.BufferOutputStream()
         opts = pacsv.WriteOptions(
-            null_string="NaN", quoting_style="none", quoting_header="none", eol="\n"
+            include_header=start == 0,
+            null_string="NaN",
+            quoting_style="none",
+            quoting_header="none",
+            eol="\n",
         )
         pacsv.write_csv(table, out, opts)
-        return out.getvalue().to_pybytes().decode()
+        return out.getvalue().to_pybytes()
 
-    return {
-        "xyzpts.csv": text(
-            xyz.reshape(F, 3 * P), [f"pt{p}_{a}" for p in range(1, P + 1) for a in "XYZ"]
-        ),
-        "xyzres.csv": text(residual_px.reshape(F, P), [f"pt{p}_dltres" for p in range(1, P + 1)]),
-    }
+    return b"".join(thread_map(text, range(0, max(len(values), 1), block)))
 
 
 def lab_points(ctx: Context, path: Path, is_3d: bool) -> tuple[np.ndarray, tuple[str, ...]]:
