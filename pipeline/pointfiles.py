@@ -39,6 +39,7 @@ from __future__ import annotations
 import codecs
 import csv
 import io
+import itertools
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -50,6 +51,7 @@ import pandas as pd
 from .errors import TrialError
 from .fsguard import read_input
 from .io import atomic_write
+from .parallel import default_jobs, thread_map
 
 __all__ = [
     "PointTable",
@@ -280,20 +282,90 @@ class _Window(io.RawIOBase):
         return n
 
 
+_SPLIT_BYTES = 32 << 20  # a file's rows this large or more are parsed in parallel pieces
+
+
+def _reader(fh, start: int, stop: int, names: list[str], threads: bool):
+    """pyarrow's streaming CSV reader over bytes [start, stop) of fh: K float columns."""
+    import pyarrow as pa
+    import pyarrow.csv as pacsv
+
+    return pacsv.open_csv(
+        _Window(fh, start, stop),
+        read_options=pacsv.ReadOptions(column_names=names, use_threads=threads),
+        parse_options=pacsv.ParseOptions(quote_char=False, ignore_empty_lines=False),
+        convert_options=pacsv.ConvertOptions(
+            column_types=dict.fromkeys(names, pa.float64()),
+            null_values=_NA_FAST,
+            strings_can_be_null=False,
+        ),
+    )
+
+
+class _MoreRows(Exception):
+    """A piece of a file held more rows than its newlines said (lone CR line ends)."""
+
+
+def _fill(batches, values: np.ndarray, r: int, grow: bool) -> tuple[np.ndarray, int, int]:
+    """Record batches into values[r:] (grown by half when ``grow`` and full) → (values,
+    rows end, nulls). More rows than values holds, without ``grow``: _MoreRows."""
+    nulls = 0
+    for batch in batches:
+        n = batch.num_rows
+        if r + n > len(values):
+            if not grow:
+                raise _MoreRows
+            grown = np.empty((max(r + n, len(values) * 3 // 2), values.shape[1]))
+            grown[:r] = values[:r]
+            values = grown
+        for j, col in enumerate(batch.columns):
+            values[r : r + n, j] = col.to_numpy(zero_copy_only=False)
+            nulls += col.null_count
+        r += n
+    return values, r, nulls
+
+
+def _pieces(path: Path, start: int, stop: int, n: int) -> list[tuple[int, int, int]]:
+    """Bytes [start, stop) cut into n pieces at line ends → (first byte, end byte, lines)
+    each; the lines counted by their newlines (the last piece's final line has none)."""
+    cuts = [start]
+    with open(path, "rb") as fh:
+        for i in range(1, n):
+            fh.seek(start + (stop - start) * i // n)
+            fh.readline()  # to the start of the next line
+            cuts.append(min(max(fh.tell(), cuts[-1]), stop))
+    cuts.append(stop)
+
+    def lines(ab: tuple[int, int]) -> int:
+        count = 0
+        with open(path, "rb") as fh:
+            fh.seek(ab[0])
+            left = ab[1] - ab[0]
+            while left > 0:
+                chunk = fh.read(min(_CHUNK, left))
+                count += chunk.count(b"\n")
+                left -= len(chunk)
+        return count
+
+    spans = [(a, b) for a, b in itertools.pairwise(cuts) if b > a]
+    counts = thread_map(lines, spans)
+    counts[-1] += 1
+    return [(a, b, k) for (a, b), k in zip(spans, counts, strict=True)]
+
+
 def _fast_rows(path: Path, header_lines: int = 1) -> tuple[str, np.ndarray] | None:
     """First header line and (R, K) values of a plain numeric CSV, else None.
 
     The rows after ``header_lines`` header lines go through pyarrow's CSV reader (exact
-    float parsing, C++, the GIL released: files read in threads parse in parallel), one
-    block at a time into the (R, K) array, so reading needs about the memory of the values
-    and the file is read once. K is the header's field count. Anything but plain numbers
-    and ``_NA_FAST`` gives None, and the careful path decides and words the error: a row
-    with another field count, an empty line before the last row, a quoted cell (quotes are
-    not special here), a word, a value beyond the bound (``inf`` too), a NaN spelled
-    otherwise.
+    float parsing, C++, the GIL released), one block at a time into the (R, K) array, so
+    reading needs about the memory of the values and the file is read once; a large file
+    is cut at line ends into one piece per core, parsed in threads into its rows of the
+    array. K is the header's field count. Anything but plain numbers and ``_NA_FAST``
+    gives None, and the careful path decides and words the error: a row with another field
+    count, an empty line before the last row, a quoted cell (quotes are not special here),
+    a word, a value beyond the bound (``inf`` too), a NaN spelled otherwise.
     """
     import pyarrow as pa
-    import pyarrow.csv as pacsv
 
     span = _span(path, header_lines)
     if span is None:
@@ -301,36 +373,39 @@ def _fast_rows(path: Path, header_lines: int = 1) -> tuple[str, np.ndarray] | No
     header, start, stop = span
     K = header.count(",") + 1
     names = [f"c{j}" for j in range(K)]
-    with open(path, "rb") as fh:  # rows expected: from the newlines of the first MiB
-        fh.seek(start)
-        first = fh.read(min(stop - start, 1 << 20))
-    rows = first.count(b"\n") + 1
-    if len(first) < stop - start:
-        rows = int(rows * (stop - start) / len(first) * 1.1) + 16
-    values = np.empty((rows, K))
-    r = nulls = 0
+    n = min(default_jobs(), (stop - start) // _SPLIT_BYTES)
+    values = None
     try:
-        with open(path, "rb") as fh:
-            reader = pacsv.open_csv(
-                _Window(fh, start, stop),
-                read_options=pacsv.ReadOptions(column_names=names, use_threads=True),
-                parse_options=pacsv.ParseOptions(quote_char=False, ignore_empty_lines=False),
-                convert_options=pacsv.ConvertOptions(
-                    column_types=dict.fromkeys(names, pa.float64()),
-                    null_values=_NA_FAST,
-                    strings_can_be_null=False,
-                ),
-            )
-            for batch in reader:
-                n = batch.num_rows
-                if r + n > len(values):  # longer than the first MiB said: grow by half
-                    grown = np.empty((max(r + n, len(values) * 3 // 2), K))
-                    grown[:r] = values[:r]
-                    values = grown
-                for j, col in enumerate(batch.columns):
-                    values[r : r + n, j] = col.to_numpy(zero_copy_only=False)
-                    nulls += col.null_count
-                r += n
+        if n >= 2:
+            pieces = _pieces(path, start, stop, n)
+            offsets = np.cumsum([0] + [k for _, _, k in pieces])
+            values = np.empty((int(offsets[-1]), K))
+
+            def parse(i: int) -> tuple[int, int]:
+                a, b, k = pieces[i]
+                r0 = int(offsets[i])
+                with open(path, "rb") as fh:
+                    try:
+                        _, end, nulls = _fill(_reader(fh, a, b, names, False), values, r0, False)
+                    except _MoreRows:
+                        return 1, 0
+                return end - r0 - k, nulls  # 0: as many rows as lines
+
+            done = thread_map(parse, range(len(pieces)))
+            if any(d for d, _ in done):  # lone CR line ends: one piece, as below
+                values = None
+            else:
+                r, nulls = len(values), sum(x for _, x in done)
+        if values is None:
+            with open(path, "rb") as fh:  # rows expected: from the newlines of the first MiB
+                fh.seek(start)
+                first = fh.read(min(stop - start, 1 << 20))
+                rows = first.count(b"\n") + 1
+                if len(first) < stop - start:
+                    rows = int(rows * (stop - start) / len(first) * 1.1) + 16
+                values, r, nulls = _fill(
+                    _reader(fh, start, stop, names, True), np.empty((rows, K)), 0, True
+                )
     except (pa.ArrowInvalid, ValueError):
         return None  # a cell that is not a number, a row with more or fewer fields
     values = values[:r]

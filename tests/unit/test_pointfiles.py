@@ -537,3 +537,27 @@ def test_a_semicolon_dlt_file_is_named(tmp_path):
         r"to use ';' as delimiter"
     ):  # fmt: skip
         read_dlt(path)
+
+
+@pytest.mark.parametrize("end", ["\n", "\r\n", "\r"])
+@pytest.mark.parametrize("pieces", [2, 3, 7])
+def test_a_large_file_read_in_pieces_equals_one_read(tmp_path, monkeypatch, end, pieces):
+    # Cut at line ends into one piece per core, parsed in threads into their rows; lone CR
+    # line ends (newlines miscount the rows) fall back to one piece.
+    from dfpipe.pipeline import pointfiles
+
+    rng = np.random.default_rng(len(end) + pieces)
+    vals = rng.normal(0, 500, (300, 4)).round(rng.integers(0, 9))
+    vals[rng.random((300, 4)) < 0.1] = np.nan
+    vals[[17, 18, 250]] = np.nan  # empty rows
+    body = end.join(",".join("" if np.isnan(v) else repr(float(v)) for v in row) for row in vals)
+    path = _write(tmp_path, XY2 + body + end)  # (a header line ends in LF or CRLF)
+    whole = pointfiles._fast_values(path)
+    monkeypatch.setattr(pointfiles, "_SPLIT_BYTES", 64)
+    monkeypatch.setattr(pointfiles, "default_jobs", lambda: pieces)
+    split = pointfiles._fast_values(path)
+    assert whole is not None and split is not None
+    np.testing.assert_array_equal(split[1], vals)
+    np.testing.assert_array_equal(whole[1], vals)
+    holed = _write(tmp_path, XY2 + "\n".join([*body.split(end)[:100], "", *body.split(end)[100:]]))
+    assert pointfiles._fast_values(holed) is None  # an empty line: the careful path
