@@ -152,7 +152,8 @@ def write_table(
     table = table.cast(schema)
     sink = pa.BufferOutputStream()
     pq.write_table(table, sink)
-    data = sink.getvalue().to_pybytes()
+    del table  # the Arrow copy of df: not needed beside the file's bytes
+    data = memoryview(sink.getvalue())  # no second copy of the bytes
     with atomic_write(path) as tmp:
         tmp.write_bytes(data)
     return hashlib.sha256(data).hexdigest()

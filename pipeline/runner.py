@@ -74,7 +74,8 @@ class StageResult:
     # Values the stage settled (e.g. an estimated wingbeat frequency): stored with the
     # tables' parameters and in the manifest.
     params: dict[str, Any] = field(default_factory=dict)
-    texts: dict[str, str | bytes] = field(default_factory=dict)  # str: written as UTF-8
+    # str: written as UTF-8; bytes or a list of parts: as they are
+    texts: dict[str, str | bytes | list[bytes]] = field(default_factory=dict)
 
 
 @dataclass
@@ -317,11 +318,22 @@ def _run_stage(
             f"stage {stage.name} returned {sorted(produced)}, declared {list(stage.outputs)}"
         )
     hashes: dict[str, str] = {}
-    for name, text in result.texts.items():
-        data = text.encode() if isinstance(text, str) else text
-        with atomic_write(staging.path(name)) as tmp:
-            tmp.write_bytes(data)
-        hashes[name] = hashlib.sha256(data).hexdigest()
+    for name in list(result.texts):
+        text = result.texts.pop(name)  # freed once written (xyzpts.csv can be 220 MB)
+        parts = (
+            [text.encode()]
+            if isinstance(text, str)
+            else [text]
+            if isinstance(text, bytes)
+            else text
+        )
+        digest = hashlib.sha256()
+        with atomic_write(staging.path(name)) as tmp, open(tmp, "wb") as fh:
+            for part in parts:
+                fh.write(part)
+                digest.update(part)
+        hashes[name] = digest.hexdigest()
+        del text, parts
     for name, table in result.tables.items():
         df = table.df
         if "trial" not in df.columns:

@@ -162,6 +162,12 @@ def read_tracks(cfg: TrialConfig) -> PointTable:
     if cfg.tracks is None or cfg.tracks_3d:
         raise ValueError("read_tracks: the trial has no 2D tracks")
     src = source(cfg)
+    if src.format != "dlc" and src.pixel_offsets is None and not any(src.frame_offsets or ()):
+        # One file holds every camera, as the trial uses it: its (read-only) array as is,
+        # not a copy (at 100,000 frames the tracks are 190 MB).
+        reader = {"dltdv": dltdv.read_xypts, "dltdv-tsv": dltdv_tsv.read, "argus": argus.read}
+        tab = reader[src.format](src.files[0], cfg.cameras.n)
+        return PointTable(cfg.tracks, tab.data, tuple(tab.names))
     cams, names = _per_camera(cfg)
     cams = _add_pixel_offsets(cfg, cams)
     if src.format == "dlc" and cfg.cameras.origin == "bottom-left":

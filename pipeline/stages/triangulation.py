@@ -76,14 +76,14 @@ def _gap_warnings(ctx: Context, seen: np.ndarray, names: list[str], limit: int =
         ctx.warn(f"… and {count - limit} more markers with gaps")
 
 
-def dltdv_texts(xyz: np.ndarray, residual_px: np.ndarray) -> dict[str, bytes]:
+def dltdv_texts(xyz: np.ndarray, residual_px: np.ndarray) -> dict[str, list[bytes]]:
     """DLTdv 8's xyzpts.csv and xyzres.csv of (F, P, 3) points and (F, P) residuals.
 
     Headers ``pt1_X,pt1_Y,pt1_Z,…`` and ``pt1_dltres,…`` in point order, one row per frame,
     ``NaN`` where missing (as DLTdv writes); floats in their shortest round-trip form
     (pyarrow's CSV writer: ``100`` for 100.0, ``1e-05`` as ``0.00001``). Blocks of rows
-    are formatted in threads (the writer releases the GIL): 100,000 frames × 39 points
-    are 220 MB of text.
+    are formatted in threads (the writer releases the GIL) and kept as parts, never joined:
+    100,000 frames × 39 points are 220 MB of text.
     """
     F, P, _ = xyz.shape
     return {
@@ -96,8 +96,8 @@ def dltdv_texts(xyz: np.ndarray, residual_px: np.ndarray) -> dict[str, bytes]:
     }
 
 
-def _csv_bytes(values: np.ndarray, names: list[str], block: int = 16_384) -> bytes:
-    """(R, K) floats → CSV bytes with header ``names``, NaN written as ``NaN``."""
+def _csv_bytes(values: np.ndarray, names: list[str], block: int = 16_384) -> list[bytes]:
+    """(R, K) floats → the parts of a CSV file with header ``names``, NaN as ``NaN``."""
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
@@ -115,7 +115,7 @@ def _csv_bytes(values: np.ndarray, names: list[str], block: int = 16_384) -> byt
         pacsv.write_csv(table, out, opts)
         return out.getvalue().to_pybytes()
 
-    return b"".join(thread_map(text, range(0, max(len(values), 1), block)))
+    return thread_map(text, range(0, max(len(values), 1), block))
 
 
 def lab_points(ctx: Context, path: Path, is_3d: bool) -> tuple[np.ndarray, tuple[str, ...]]:

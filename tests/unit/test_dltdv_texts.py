@@ -18,7 +18,7 @@ def test_dltdv_texts_round_trip(frames):
     xyz = rng.normal(0, 100, (frames, 4, 3)) * 10.0 ** rng.integers(-6, 6, (frames, 4, 1))
     xyz[rng.random((frames, 4)) < 0.2] = np.nan
     res = np.where(np.isnan(xyz[..., 0]), np.nan, rng.random((frames, 4)))
-    out = dltdv_texts(xyz, res)
+    out = {k: b"".join(v) for k, v in dltdv_texts(xyz, res).items()}
     pts = out["xyzpts.csv"].decode()
     assert pts.splitlines()[0] == ",".join(f"pt{p}_{a}" for p in range(1, 5) for a in "XYZ")
     assert (
@@ -35,6 +35,6 @@ def test_dltdv_texts_round_trip(frames):
 
 def test_blocks_join_to_one_file():
     v = np.arange(30.0).reshape(10, 3)
-    whole = _csv_bytes(v, ["a", "b", "c"], block=100)
-    assert _csv_bytes(v, ["a", "b", "c"], block=3) == whole
+    whole = b"".join(_csv_bytes(v, ["a", "b", "c"], block=100))
+    assert b"".join(_csv_bytes(v, ["a", "b", "c"], block=3)) == whole
     assert whole.count(b"a,b,c") == 1 and whole.count(b"\n") == 11
