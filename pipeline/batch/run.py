@@ -139,6 +139,8 @@ def reused_row(trial: str, dataset: str, previous: dict[str, str]) -> dict[str, 
     batch starts no worker; anything unreadable or odd means "not known": the worker
     decides, and words any error.
     """
+    if not previous:  # never copied into this dataset: a worker runs it (and the parent
+        return None  # need not import the stages to find that out)
     from ..config import load_trial
     from ..runner import up_to_date
     from ..stages import REGISTRY
