@@ -186,6 +186,7 @@ class TrialConfig:
     body_method: str = "wingbeat"
     wing_window: float = 0.4
     smooth_wing_markers: bool = False
+    hinge_symmetry: bool = False
     outlier_px: float | str | None = "auto"  # px, "auto" (scale-aware) or None (never drop)
     raw: Mapping[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
@@ -548,7 +549,11 @@ def parse_trial(raw: dict, root: Path, src: Path, default_name: str | None = Non
         kw["yframe"] = yf
 
     if top.has("wings"):
-        wings_tab = _Section(src, "wings", raw["wings"], WINGS)
+        wings_tab = _Section(src, "wings", raw["wings"], (*WINGS, "hinge_symmetry"))
+        sym = wings_tab.get("hinge_symmetry", False)
+        if not isinstance(sym, bool):
+            raise wings_tab.err("hinge_symmetry", f"must be true or false, got {sym!r}")
+        kw["hinge_symmetry"] = sym
         kw["wings"] = {
             w: _wing(_Section(src, f"wings.{w}", wings_tab.table[w], (*STATIONS, "span")), w)
             for w in WINGS

@@ -65,22 +65,51 @@ def _layout(wing: WingConfig) -> tuple[list[int], dict, tuple | None, list[int]]
     return points, stations, None, [ix[0] for ix in stations.values()]
 
 
+def _hinge_fits(
+    wings: dict[str, WingConfig], own: dict[str, np.ndarray], symmetry: bool
+) -> dict[str, HingeFit]:
+    """wing → HingeFit in the wing's own (mirrored, for right wings) coordinates.
+
+    own : wing → (F, K, 3) markers, right wings already mirrored. With ``symmetry`` a pair
+    with both wings present is fitted as one: the left markers and the mirrored right ones
+    share one centre (each marker keeps its own radius), so both hinges are that centre,
+    mirror images of each other about the body x–z plane.
+    """
+    fits: dict[str, HingeFit] = {}
+    for members in PAIRS.values():
+        present = [w for w in members if w in wings]
+        if symmetry and len(present) == 2:
+            K = own[present[0]].shape[1]
+            anchor = _layout(wings[present[0]])[3]
+            joint = fit_hinge(
+                np.concatenate([own[w] for w in present], axis=1),
+                anchor=[*anchor, *(K + a for a in _layout(wings[present[1]])[3])],
+            )
+            fits |= dict.fromkeys(present, joint)
+            continue
+        for w in present:
+            fits[w] = fit_hinge(own[w], anchor=_layout(wings[w])[3])
+    return fits
+
+
 def compute_wings(
-    wings: dict[str, WingConfig], markers: dict[str, np.ndarray]
+    wings: dict[str, WingConfig], markers: dict[str, np.ndarray], *, hinge_symmetry: bool = False
 ) -> tuple[WingsResult, list[str]]:
     """Hinges, stroke planes and wing angles from body-frame markers (pure: arrays in, out).
 
     wings : the trial's wings (name → WingConfig); markers : name → (F, K, 3) the wing's
-    markers in the real body frame, in ``_layout`` order. Returns the result and warnings.
+    markers in the real body frame, in ``_layout`` order. hinge_symmetry : fit each pair's
+    hinges as one, mirrored about the body x–z plane (``[wings] hinge_symmetry``). Returns
+    the result and warnings.
     """
     warnings: list[str] = []
-    hinges: dict[str, HingeFit] = {}
     frames: dict[str, dict[str, np.ndarray]] = {}
+    own = {n: markers[n] if n[0] == "L" else mirror(markers[n]) for n in wings}
+    hinges = _hinge_fits(wings, own, hinge_symmetry)
     for name, wing in wings.items():
-        _, stations, span, anchor = _layout(wing)
-        m = markers[name] if name[0] == "L" else mirror(markers[name])
-        fit = fit_hinge(m, anchor=anchor)
-        hinges[name] = fit
+        _, stations, span, _ = _layout(wing)
+        m = own[name]
+        fit = hinges[name]
         if not fit:
             warnings.append(f"{name}: no hinge fit ({fit.reason}) → NaN")
         elif fit.planar:
@@ -222,7 +251,7 @@ def compute(ctx: Context) -> StageResult:
         name: lab_to_body(_marker_array(pts, frames, _layout(wing)[0]), com, R_LB)
         for name, wing in cfg.wings.items()
     }
-    res, notes = compute_wings(dict(cfg.wings), markers)
+    res, notes = compute_wings(dict(cfg.wings), markers, hinge_symmetry=cfg.hinge_symmetry)
     for n in notes:
         ctx.warn(n)
 
@@ -238,7 +267,7 @@ def compute(ctx: Context) -> StageResult:
             # smoothed at the wing window before any geometry (off by default: it biases
             # the pitch where the wing flips faster than the window, see the README).
             smoothed = {n: lowess(m, 1.0 / cfg.fps, window).value for n, m in markers.items()}
-            res, _ = compute_wings(dict(cfg.wings), smoothed)
+            res, _ = compute_wings(dict(cfg.wings), smoothed, hinge_symmetry=cfg.hinge_symmetry)
             deg = np.stack([res.angles[w][st] for w, st in series], axis=1)
         rates = lowess(deg, 1.0 / cfg.fps, window).d1
     missing = ~np.isfinite(deg).all(axis=2)  # (F, S)
@@ -282,6 +311,7 @@ def _params(cfg: TrialConfig) -> dict:
         "wingbeat_hz": cfg.wingbeat_hz,
         "wing_window": cfg.wing_window,
         "smooth_wing_markers": cfg.smooth_wing_markers,
+        "hinge_symmetry": cfg.hinge_symmetry,
         "wings": {
             w: ({"span": list(c.span)} if c.span else {k: list(v) for k, v in c.stations.items()})
             for w, c in cfg.wings.items()

@@ -301,6 +301,41 @@ def test_two_marker_layout(tmp_path_factory):
     assert out["hinges"]["rms"].max() < 0.3
 
 
+def test_hinge_symmetry_fits_each_pair_as_mirror_images(tmp_path_factory):
+    """[wings] hinge_symmetry = true: one centre per pair, mirrored about the body x–z plane.
+
+    With the true body pose (large arena, 0.2 mm) both wings' markers then fix one centre:
+    over seeds 0–5 the RMS hinge error over the four wings falls from 0.06–0.19 mm to
+    0.04–0.15 mm and deviation from 1.14–1.32° to 1.12–1.15° (seed 5: 0.078 → 0.051 mm).
+    """
+    _, trial, truth = _write(
+        tmp_path_factory, "sym", preset="large-arena", seed=5, n_frames=400, noise_mm=0.2
+    )
+    sym = trial.parent / "sym"
+    shutil.copytree(trial, sym)
+    toml = sym / "trial.toml"
+    toml.write_text(
+        toml.read_text().replace("[wings.LF]", "[wings]\nhinge_symmetry = true\n\n[wings.LF]", 1)
+    )
+    ref = pd.read_parquet(truth / "hinges.parquet").set_index("wing")
+    err = {}
+    for name, folder in (("own", trial), ("sym", sym)):
+        _, out = _run_truth_body(folder, truth)
+        h = out["hinges"].set_index("wing")
+        err[name] = np.linalg.norm(h[list("xyz")] - ref.loc[h.index, list("xyz")], axis=1)
+        if name == "sym":
+            for left, right in PAIRS.values():
+                np.testing.assert_allclose(
+                    h.loc[right, list("xz")], h.loc[left, list("xz")], atol=1e-12
+                )
+                assert h.loc[right, "y"] == pytest.approx(-h.loc[left, "y"], abs=1e-12)
+            dev = _merged(out["wings"], truth)
+            assert _rms(dev.deviation_deg - dev.deviation_deg_true) <= 1.2  # measured 1.15°
+    rms = {k: float(np.sqrt(np.mean(e**2))) for k, e in err.items()}
+    assert rms["sym"] <= 0.8 * rms["own"], rms  # measured 0.051 vs 0.078 mm
+    assert err["sym"].max() <= 0.15  # measured 0.064 mm (the issue's 0.6 mm)
+
+
 # -- wings, stations and markers absent -----------------------------------------------------
 def test_absent_wings_and_stations_are_absent_and_gaps_are_nan(tmp_path_factory):
     synth = make_trial(

@@ -349,3 +349,16 @@ def test_body_method_default_and_choices(tmp_path):
     _edit(tmp_path, '"lowess"', '"spline"')
     with pytest.raises(TrialError, match=r"\[smoothing\] body_method: must be one of 'wingbeat'"):
         load_trial(tmp_path)
+
+
+def test_hinge_symmetry_default_and_values(tmp_path):
+    write_dlt_trial(
+        tmp_path, extra_toml="[markers]\nyframe = [1, 2, 3]\n[wings.LF]\nspan = [4, 5]\n"
+    )
+    assert load_trial(tmp_path).hinge_symmetry is False  # off unless asked for
+    _edit(tmp_path, "[wings.LF]", "[wings]\nhinge_symmetry = true\n[wings.LF]")
+    cfg = load_trial(tmp_path)
+    assert cfg.hinge_symmetry is True and cfg.wings["LF"].span == (4, 5)
+    _edit(tmp_path, "hinge_symmetry = true", 'hinge_symmetry = "yes"')
+    with pytest.raises(TrialError, match=r"\[wings\] hinge_symmetry: must be true or false"):
+        load_trial(tmp_path)
