@@ -119,44 +119,94 @@ def _interior(n: int, harmonics: int, cps: float):
 
 @functools.lru_cache(maxsize=64)
 def _edge(n: int, harmonics: int, cps: float):
-    """Rows 0…half−1 (window 0…n−1): weights (half, n), design (half, n, P), evaluators
-    (half, 3, P) and the gap-free kernels (half, 3, n). The last rows are their time
-    reversal. Cached."""
+    """The end rows 0…half−1, all fitted on the window 0…n−1. Cached.
+
+    Row i's fit is in offsets k = j − i, but a cubic in k and harmonics in k span the same
+    functions of j for every i (a shift of a polynomial is a polynomial, of a sinusoid a
+    sinusoid), so one design X (n, P) over j serves every row; only the tricube weights
+    W (half, n) and the evaluators E (half, 3, P) (value, d/dj, d²/dj² at j = i) differ.
+    Then every row's normal matrix is one product W @ XX, XX (n, P²) the column products.
+    Returns W, X, XX, E and the gap-free rows' kernels L (half, 3, n).
+    """
     half = (n - 1) // 2
     i = np.arange(half)[:, None]
     k = (np.arange(n)[None, :] - i).astype(float)
-    h = np.abs(k).max(axis=1) + 1.0
-    w = _tricube(k / h[:, None])
-    X = _basis(k, h, harmonics, cps)
-    E = _evaluators(h, harmonics, cps)
-    XtW = (X * w[:, :, None]).transpose(0, 2, 1)
-    L = E @ np.linalg.solve(XtW @ X, XtW)  # (half, 3, n): the gap-free edge rows' kernels
-    for a in (w, X, E, L):
-        a.flags.writeable = False
-    return w, X, E, L
+    W = _tricube(k / (np.abs(k).max(axis=1, keepdims=True) + 1.0))
+    c = (n - 1) / 2.0
+    s = c + 1.0
+    j = np.arange(n) - c  # centred sample index; the rows' points are j[:half]
+    u = j / s
+    P = n_params(harmonics)
+    X = np.empty((n, P))
+    E = np.zeros((half, 3, P))
+    ui = u[:half]
+    for p in range(_DEG + 1):
+        X[:, p] = u**p
+        E[:, 0, p] = ui**p
+        if p >= 1:
+            E[:, 1, p] = p * ui ** (p - 1) / s
+        if p >= 2:
+            E[:, 2, p] = p * (p - 1) * ui ** (p - 2) / s**2
+    for m in range(1, harmonics + 1):
+        w = 2.0 * np.pi * cps * m
+        cos, sin = np.cos(w * j), np.sin(w * j)
+        a, b = _DEG - 1 + 2 * m, _DEG + 2 * m
+        X[:, a], X[:, b] = cos, sin
+        E[:, 0, a], E[:, 1, a], E[:, 2, a] = cos[:half], -w * sin[:half], -(w**2) * cos[:half]
+        E[:, 0, b], E[:, 1, b], E[:, 2, b] = sin[:half], w * cos[:half], -(w**2) * sin[:half]
+    XX = (X[:, :, None] * X[:, None, :]).reshape(n, P * P)
+    A = (W @ XX).reshape(half, P, P)
+    # E A⁻¹ Xᵀ W per row, by solving for E (3 right-hand sides) rather than for Xᵀ W (n).
+    Z = np.linalg.solve(A, E.transpose(0, 2, 1))  # (half, P, 3); A is symmetric
+    L = (Z.transpose(0, 2, 1) @ X.T) * W[:, None, :]
+    for a_ in (W, X, XX, E, L):
+        a_.flags.writeable = False
+    return W, X, XX, E, L
 
 
-def _solve_rows(A: np.ndarray, B: np.ndarray, E: np.ndarray) -> np.ndarray:
-    """E A⁻¹ B per row: A (R, P, P), B (R, P, K), E (R, 3, P) or (3, P) → (3, R, K).
+def _row_solvers(A: np.ndarray, E: np.ndarray) -> np.ndarray:
+    """E A⁻¹ per row: A (R, P, P), E (R, 3, P) or (3, P) → G (R, 3, P), so that a row's
+    value and derivatives are G B for its moments B (P, K).
 
     Rows whose (Jacobi-scaled) normal matrix is numerically singular (too few distinct
     samples for the fit) are NaN: no guess.
     """
-    R = A.shape[0]
-    out = np.full((3, R, B.shape[2]), np.nan)
+    R, P = A.shape[0], A.shape[1]
+    G = np.full((R, 3, P), np.nan)
     if R == 0:
-        return out
+        return G
     d = np.sqrt(np.clip(np.einsum("rpp->rp", A), 1e-300, None))
     S = A / d[:, :, None] / d[:, None, :]
     lam = np.linalg.eigvalsh(S)
     ok = lam[:, 0] > 1e-10 * lam[:, -1]
     if ok.any():
-        beta = np.linalg.solve(S[ok], B[ok] / d[ok][:, :, None]) / d[ok][:, :, None]
-        if E.ndim == 3:
-            out[:, ok] = np.einsum("rip,rpk->irk", E[ok], beta)
-        else:
-            out[:, ok] = np.einsum("ip,rpk->irk", E, beta)
-    return out
+        Eo = np.broadcast_to(E, (R, 3, P))[ok] / d[ok][:, None, :]
+        Z = np.linalg.solve(S[ok], Eo.transpose(0, 2, 1))  # S is symmetric
+        G[ok] = Z.transpose(0, 2, 1) / d[ok][:, None, :]
+    return G
+
+
+#: Row solvers of the last few gap patterns (``_cached_solvers``): the quaternion and the
+#: Euler angles of a trial share their gaps and settings, so the second series reuses the
+#: first's per-row solves. Few entries: each holds (rows, 3, P) floats.
+_SOLVERS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+_SOLVERS_MAX = 4
+
+
+def _cached_solvers(key: tuple, build) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, G) for ``key`` (settings and the validity mask's bytes), from ``build()``."""
+    hit = _SOLVERS.pop(key, None)
+    if hit is None:
+        hit = build()
+        while len(_SOLVERS) >= _SOLVERS_MAX:
+            _SOLVERS.pop(next(iter(_SOLVERS)))
+    _SOLVERS[key] = hit  # most recent last
+    return hit
+
+
+def _apply(G: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """G (R, 3, P) applied to moments B (R, P, K) → (3, R, K)."""
+    return (G @ B).transpose(1, 0, 2)
 
 
 def _fit(y: np.ndarray, n: int, harmonics: int, cps: float, min_points: int) -> np.ndarray:
@@ -189,17 +239,21 @@ def _fit(y: np.ndarray, n: int, harmonics: int, cps: float, min_points: int) -> 
             Em = _evaluators(np.array(half + 1.0), harmonics, cps)
             for u_i, c0 in enumerate(cols[iu]):
                 cs = cols[inv == u_i]
-                r = np.flatnonzero(part[:, c0])
+
+                def build(c0=c0):
+                    r = np.flatnonzero(part[:, c0])
+                    # A[p, q] at each row: correlation of the mask with w·X_p·X_q.
+                    Am = _correlate(g[:, [c0]], mom.reshape(P * P, n))[:, half + r, 0]
+                    return r, _row_solvers(Am.T.reshape(-1, P, P), Em)
+
+                key = ("mid", n, harmonics, cps, min_points, valid[:, c0].tobytes())
+                r, G = _cached_solvers(key, build)
                 if r.size == 0:
                     continue
-                # A[p, q] at each row: correlation of the mask with w·X_p·X_q.
-                Am = _correlate(g[:, [c0]], mom.reshape(P * P, n))[:, half + r, 0]
-                Am = Am.T.reshape(-1, P, P)
                 Bm = _correlate(y0[:, cs], (w * X.T))[:, half + r]  # (P, R, Kc)
-                sub = _solve_rows(Am, np.moveaxis(Bm, 1, 0), Em)
-                out[:, half + r[:, None], cs[None, :]] = sub
+                out[:, half + r[:, None], cs[None, :]] = _apply(G, np.moveaxis(Bm, 1, 0))
     # The ends: windows 0…n−1 and F−n…F−1, per-row asymmetric fits.
-    we, Xe, Ee, Le = _edge(n, harmonics, cps)
+    We, Xe, XXe, Ee, Le = _edge(n, harmonics, cps)
     for seg, rows_e, flip in (
         (slice(0, n), np.arange(half), False),
         (slice(F - n, F), np.arange(F - 1, F - half - 1, -1), True),
@@ -213,15 +267,18 @@ def _fit(y: np.ndarray, n: int, harmonics: int, cps: float, min_points: int) -> 
             cs = np.flatnonzero(inv == u_i)
             ok = valid[rows_e][:, cs] & (gs[:, cs[0]].sum() >= min_points)
             if gs[:, cs[0]].all():  # a gap-free end window: fixed kernels
-                sub = np.einsum("rin,nk->irk", Le, ys[:, cs])
+                sub = (Le @ ys[:, cs]).transpose(1, 0, 2)  # (3, half, Kc)
                 if flip:
                     sub[1] *= -1.0
                 out[:, rows_e[:, None], cs[None, :]] = np.where(ok, sub, np.nan)
                 continue
-            XtW = (Xe * (we * gs[:, cs[0]][None, :])[:, :, None]).transpose(0, 2, 1)
-            A = XtW @ Xe  # (half, P, P), batched BLAS
-            B = XtW @ ys[:, cs]  # (half, P, Kc)
-            sub = _solve_rows(A, B, Ee)  # (3, half, Kc)
+            Wg = We * gs[:, cs[0]][None, :]  # (half, n): the rows' weights on valid samples
+            key = ("end", n, harmonics, cps, gs[:, cs[0]].tobytes())
+            _, G = _cached_solvers(
+                key, lambda Wg=Wg: (None, _row_solvers((Wg @ XXe).reshape(half, P, P), Ee))
+            )
+            B = (Wg @ (Xe[:, :, None] * ys[:, None, cs]).reshape(n, -1)).reshape(half, P, -1)
+            sub = _apply(G, B)  # (3, half, Kc)
             if flip:
                 sub[1] *= -1.0  # odd derivative changes sign under time reversal
             out[:, rows_e[:, None], cs[None, :]] = np.where(ok, sub, np.nan)

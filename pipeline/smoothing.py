@@ -69,7 +69,9 @@ def window_samples(window_wingbeats: float, fps: float, wingbeat_hz: float) -> i
 
 
 def _tricube(u: np.ndarray) -> np.ndarray:
-    return np.clip(1.0 - np.abs(u) ** 3, 0.0, None) ** 3
+    a = np.abs(u)
+    t = np.clip(1.0 - a * a * a, 0.0, None)  # products, not ** (pow is ~5x slower)
+    return t * t * t
 
 
 def _readonly(*arrays: np.ndarray) -> None:

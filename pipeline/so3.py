@@ -290,10 +290,16 @@ def gate_by_pitch(
     omega_e, omega_q : (F, ..., 3); pitch : θ (F, ...), rad. Returns ω (F, ..., 3) and
     use_quaternion (F, ...).
     """
-    from scipy.ndimage import minimum_filter1d  # here: a start-up import otherwise
-
-    c = minimum_filter1d(np.abs(np.cos(pitch)), 2 * halfwidth + 1, axis=0, mode="nearest")
-    use_q = ~(c > cos_min)
+    # The running minimum over ±halfwidth (ends padded with the end values). By a strided
+    # view, not scipy.ndimage: importing ndimage costs the body stage more than the
+    # smoothing itself (~0.3–0.9 s).
+    c = np.abs(np.cos(np.asarray(pitch, dtype=float)))
+    pad = [(halfwidth, halfwidth)] + [(0, 0)] * (c.ndim - 1)
+    windows = np.lib.stride_tricks.sliding_window_view(
+        np.pad(c, pad, mode="edge"), 2 * halfwidth + 1, axis=0
+    )
+    with np.errstate(invalid="ignore"):
+        use_q = ~(windows.min(axis=-1) > cos_min)
     return np.where(use_q[..., None], omega_q, omega_e), use_q
 
 

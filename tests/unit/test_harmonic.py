@@ -140,3 +140,27 @@ def test_choose_each_is_choose_per_record():
         one = choose(recs[:, n], DT, HZ, windows, (0, 1, 2))
         assert (win[n], H[n]) == (one.window, one.harmonics)
     assert win[2] > win[0]  # more noise, a longer window
+
+
+def test_series_sharing_gaps_reuse_the_row_solves_exactly():
+    """The per-row solves of a gap pattern are cached (the quaternion and the Euler angles
+    share theirs); a second series with the same gaps gets its own fit, not the first's."""
+    from dfpipe.pipeline import harmonic
+
+    rng = np.random.default_rng(3)
+    F, dt, hz = 700, 1 / 4000, 35.0
+    t = np.arange(F) * dt
+    gaps = rng.random(F) < 0.05
+    gaps[:4] = gaps[-9:-6] = True
+    y1 = np.sin(2 * np.pi * hz * t) + 40 * t**2 + rng.normal(0, 0.01, F)
+    y2 = np.cos(4 * np.pi * hz * t) - 3 * t + rng.normal(0, 0.01, F)
+    y1[gaps] = y2[gaps] = np.nan
+    a, b = (harmonic_smooth(y, dt, 301, hz, 2) for y in (y1, y2))
+    harmonic._SOLVERS.clear()
+    both = harmonic_smooth(np.stack([y1, y2], axis=1), dt, 301, hz, 2)
+    for k in ("value", "d1", "d2"):
+        ref = getattr(both, k)
+        scale = np.nanmax(np.abs(ref))
+        np.testing.assert_allclose(getattr(a, k), ref[:, 0], rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(getattr(b, k), ref[:, 1], rtol=0, atol=1e-12 * scale)
+        assert np.isfinite(ref[~gaps]).mean() > 0.95  # the gaps' neighbours are fitted too
