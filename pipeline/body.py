@@ -26,7 +26,7 @@ Shapes: F flight frames, N rows of a still file, L landmarks. Lengths in the tri
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -55,6 +55,7 @@ __all__ = [
     "gated_omega",
     "intersect_lines",
     "landmarks_spread",
+    "template_rotation_se",
     "to_yframe",
     "yframe_axes",
 ]
@@ -141,12 +142,17 @@ class Template:
     yframe : (3, 3) points 1–3 (rows); landmarks : (L, 3), in the order given (FL, FR, R);
     n_frames : anatomy frames used; rms : RMS distance of those frames' points from the
     template after the rigid fit (the digitising scatter plus any non-rigidity).
+    rotation_se : (3,) rad, the standard error of the body orientation the template gives
+    (R_LB of every flight frame shares this one error), as a rotation about x_B, y_B, z_B,
+    from the frames' scatter (``template_rotation_se``); NaN from one frame or without
+    landmarks FL, FR, R.
     """
 
     yframe: np.ndarray
     landmarks: np.ndarray
     n_frames: int
     rms: float
+    rotation_se: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
 
 
 def anatomy_template(yframe: np.ndarray, landmarks: np.ndarray, *, iters: int = 3) -> Template:
@@ -180,7 +186,37 @@ def anatomy_template(yframe: np.ndarray, landmarks: np.ndarray, *, iters: int = 
         rms = float(np.sqrt(np.mean(np.sum((local - ref) ** 2, axis=-1))))
         mean = local.mean(axis=0)
         ref = to_yframe(mean, mean[:3])
-    return Template(ref[:3], ref[3:], len(pts), rms)
+    se = template_rotation_se(local, ref) if landmarks.shape[1] >= 3 else np.full(3, np.nan)
+    return Template(ref[:3], ref[3:], len(pts), rms, se)
+
+
+def _rotvec(R: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(R).as_rotvec()
+
+
+def template_rotation_se(frames: np.ndarray, template: np.ndarray) -> np.ndarray:
+    """Standard error (3,) rad of the body orientation that a mean template gives.
+
+    frames : (N, 6, 3) each anatomy frame's y-frame points 1–3 and landmarks FL, FR, R,
+    rigidly aligned to ``template`` (6, 3) (Y-coordinates), their mean.
+
+    Each frame alone is a template: its y-frame fitted onto the mean's (as a flight frame
+    is fitted) and its landmarks' axes give the body orientation, off the mean's by a
+    small rotation δ_f (about x_B, y_B, z_B). The mean template's own error is, to first
+    order, the mean of the frames' δ_f, so its standard error is their standard deviation
+    over √N. This is the noise floor of the anatomy frames: every flight frame's R_LB
+    shares the error, and no smoothing removes it (it is ≈ σ√2 / |FL − FR| about x_B and
+    z_B for σ of noise per coordinate of the mean landmarks). NaN for N < 2.
+    """
+    frames = np.asarray(frames, dtype=float)
+    N = len(frames)
+    if N < 2:
+        return np.full(3, np.nan)
+    R_fit, _, _ = fit_rigid(frames[:, :3], np.broadcast_to(template[:3], (N, 3, 3)))
+    R_LB = R_fit @ body_axes(*np.moveaxis(frames[:, 3:6], 1, 0))
+    R_ref = body_axes(*template[3:6])
+    delta = _rotvec(np.einsum("ji,fjk->fik", R_ref, R_LB))  # R_refᵀ R_LB,f, body frame
+    return np.std(delta, axis=0, ddof=1) / np.sqrt(N)
 
 
 COLLINEAR_RTOL = 1e-3

@@ -316,6 +316,14 @@ def _marker_noise(m: Measured) -> float | None:
     return float(np.sqrt(np.median(r2) / _CHI2_3_MEDIAN_OVER_3))
 
 
+def _rounded_deg(rad: np.ndarray) -> Any:
+    """rad → degrees rounded for the manifest (None for NaN: one anatomy frame)."""
+    deg = np.round(np.degrees(np.asarray(rad, dtype=float)), 4)
+    if deg.ndim == 0:
+        return float(deg) if np.isfinite(deg) else None
+    return [float(d) if np.isfinite(d) else None for d in deg]
+
+
 def _table(m: Measured, k: BodyKinematics) -> pd.DataFrame:
     deg = np.degrees(k.euler)
     has_pose = np.isfinite(k.euler).all(axis=1)
@@ -385,6 +393,9 @@ def compute(ctx: Context) -> StageResult:
         **info,
         "anatomy_frames_used": m.template.n_frames,
         "template_rms": round(m.template.rms, 6),
+        # The anatomy frames' noise floor: every frame's orientation shares this error.
+        "template_rotation_se_deg": _rounded_deg(m.template.rotation_se),
+        "template_orientation_se_deg": _rounded_deg(np.sqrt(np.sum(m.template.rotation_se**2))),
         "yframe_fit_rms_median": float(np.nanmedian(m.fit_rms)) if n_missing < len(df) else None,
         "marker_noise_estimated": _marker_noise(m),
         "com_source": (

@@ -21,7 +21,13 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from dfpipe.pipeline.angular import continuous_euler
-from dfpipe.pipeline.body import WingbeatSmoothing, body_axes, body_kinematics, to_yframe
+from dfpipe.pipeline.body import (
+    WingbeatSmoothing,
+    body_axes,
+    body_kinematics,
+    fit_rigid,
+    to_yframe,
+)
 from dfpipe.pipeline.cli import main
 from dfpipe.pipeline.config import load_trial
 from dfpipe.pipeline.euler import matrix_to_zyx
@@ -102,15 +108,17 @@ def _smoothed_truth(trial, ref: pd.DataFrame):
 def _template_offset(trial, truth) -> Rotation:
     """The constant body-frame rotation the landmark template puts on every pose: R_LB of
     the pipeline = R_LB,true · offset (from the template's landmarks against the truth's).
-    The smoother cannot remove it; the anatomy frames' noise sets it (~0.1–0.35° here)."""
+    The smoother cannot remove it; the anatomy frames' noise sets it (~0.1–0.35° here).
+    Both parts: the landmarks' axes, and the y-frame template's own error, through the
+    rigid fit of the template to exact y-frame points (as every flight frame is fitted)."""
     cfg = load_trial(trial)
     m = measure(Context(cfg, trial / "dfpipe", log=lambda msg: None))
     tj = json.loads((truth / "truth.json").read_text())
     Y_B = np.array(tj["body_frame"]["yframe"])
     lm = to_yframe(np.array([tj["body_frame"][k] for k in ("FL", "FR", "R")]), Y_B)
     R_YB_true = body_axes(*lm)
-    # (The y-frame template's own error, ~0.05°, is left in: R_LY is a fit to it.)
-    return Rotation.from_matrix(R_YB_true.T @ body_axes(*m.template.landmarks[:3]))
+    R_fit, _, _ = fit_rigid(m.template.yframe, to_yframe(Y_B, Y_B)[None])
+    return Rotation.from_matrix(R_YB_true.T @ R_fit[0] @ body_axes(*m.template.landmarks[:3]))
 
 
 def _copy(trial, dest):
@@ -389,6 +397,15 @@ def test_default_noise_against_truth(noisy):
     assert summ["body_window_samples"] > 2 * window_samples(0.8, 4000, 35)
     assert 0.04 <= summ["marker_noise_estimated"] <= 0.07
     assert 0.5 <= summ["pose_noise_deg_estimated"] <= 1.5
+    # The template's noise floor from the anatomy frames' scatter: the standard error of
+    # the orientation every frame shares, about x_B, y_B, z_B (Monte Carlo over the anatomy
+    # noise of this trial, 150 draws: 0.137, 0.089, 0.178°; one trial's estimate scatters
+    # by ~7 %), and the actual offset is within it.
+    se = np.array(summ["template_rotation_se_deg"])
+    np.testing.assert_allclose(se, [0.137, 0.089, 0.178], rtol=0.25)
+    assert summ["template_orientation_se_deg"] == pytest.approx(np.hypot.reduce(se), abs=2e-4)
+    offset = np.degrees(_template_offset(trial, truth).as_rotvec())
+    assert (np.abs(offset) <= 3 * se).all(), (offset, se)
 
 
 def test_wingbeat_estimated_when_absent(noisy, tmp_path):

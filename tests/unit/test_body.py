@@ -133,6 +133,41 @@ def test_anatomy_template_recovers_landmarks():
         anatomy_template(yf[:1], np.full((1, 3, 3), np.nan))
 
 
+def test_template_rotation_se_is_the_spread_of_its_own_error():
+    """The template's rotation standard error (from the frames' scatter) against the RMS of
+    its actual error over 300 noise draws: a still scene, anisotropic noise (0.03, 0.05,
+    0.08 mm along lab x, y, z, as a 3-camera rig's depth error), 60 frames.
+
+    The floor this measures: about x_B and z_B ≈ σ√2 / |FL − FR| / √N (the landmarks
+    3.6 mm apart), about y_B the rear landmark's 5.5 mm lever; the y-frame adds its own.
+    """
+    rng = np.random.default_rng(11)
+    N, draws = 60, 300
+    R = Rotation.from_euler("ZYX", [0.7, -0.2, 0.1]).as_matrix()
+    t = np.array([10.0, -4.0, 30.0])
+    pts = to_lab(R[None], t[None], np.vstack([YFRAME_B, LANDMARKS_B]))[0]
+    sd = np.array([0.03, 0.05, 0.08])
+    truth = body_axes(*LANDMARKS_B)  # = I: the body frame itself
+    err, se = [], []
+    for _ in range(draws):
+        noisy = pts + rng.normal(0.0, 1.0, (N, 6, 3)) * sd
+        tpl = anatomy_template(noisy[:, :3], noisy[:, 3:])
+        # The body orientation this template gives a flight frame showing the exact y-frame.
+        R_fit, _, _ = fit_rigid(tpl.yframe, YFRAME_B[None])
+        R_LB = R_fit[0] @ body_axes(*tpl.landmarks)
+        err.append(Rotation.from_matrix(truth.T @ R_LB).as_rotvec())
+        se.append(tpl.rotation_se)
+    rms = np.sqrt(np.mean(np.square(err), axis=0))
+    mean_se = np.mean(se, axis=0)
+    # 300 draws: the RMS itself is known to ±4 % (1σ); the estimate's mean within 12 %.
+    np.testing.assert_allclose(mean_se, rms, rtol=0.12)
+    # The floor's leading term about z_B: the FL − FR direction's error across itself.
+    base = np.linalg.norm(LANDMARKS_B[0] - LANDMARKS_B[1])
+    assert rms[2] > np.sqrt(2) * 0.03 / base / np.sqrt(N)  # at least the x noise alone
+    one = anatomy_template(pts[None, :3], pts[None, 3:])
+    assert np.isnan(one.rotation_se).all()  # one frame: no scatter to measure
+
+
 def test_intersect_lines_and_near_parallel_error():
     x0 = np.array([1.0, -2.0, 3.0])
     d = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0], [0.0, 1.0, -1.0]])
