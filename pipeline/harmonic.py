@@ -45,6 +45,7 @@ __all__ = [
     "Choice",
     "choose",
     "choose_each",
+    "choose_many",
     "harmonic_smooth",
     "max_harmonics",
     "n_params",
@@ -398,16 +399,40 @@ def choose(
     than P + 2 or longer than 2F / 3, or whose harmonics the frame rate does not resolve,
     are left out. ValueError when none is left or no sample is scored.
     """
-    y = np.asarray(y, dtype=float)
-    flat = y.reshape(y.shape[0], -1)
-    cands, rss = _scores(flat, dt, hz, windows, harmonics)
-    keep = np.isfinite(rss[0])
-    scores = [
-        (n, H, float(np.mean(r[keep])) / (1.0 - lii) ** 2, np.sqrt(np.mean(r[keep])) / (1.0 - lii))
-        for (n, H, lii), r in zip(cands, rss, strict=True)
-    ]
-    n, H, gcv, noise = min(scores, key=lambda s: s[2])
-    return Choice(n, H, gcv, float(noise), tuple((a, b, c) for a, b, c, _ in scores))
+    return choose_many([y], dt, hz, windows, harmonics)[0]
+
+
+def choose_many(
+    ys: list[np.ndarray],
+    dt: float,
+    hz: float,
+    windows: np.ndarray,
+    harmonics: tuple[int, ...],
+) -> tuple[Choice, ...]:
+    """``choose`` for several arrays of one record (each (F, ...), same F), each getting
+    its own choice: one pass over the candidates for all of them (the body stage's
+    orientation and centre of mass). ValueError as ``choose``, for any of them."""
+    flats = [np.asarray(y, dtype=float).reshape(np.shape(y)[0], -1) for y in ys]
+    cands, rss = _scores(np.concatenate(flats, axis=1), dt, hz, windows, harmonics)
+    out, col = [], 0
+    for flat in flats:
+        part = rss[:, col : col + flat.shape[1]]
+        col += flat.shape[1]
+        keep = np.isfinite(part[0])
+        if not keep.any():
+            raise ValueError("no candidate window fits the series (too short, or no data)")
+        scores = [
+            (
+                n,
+                H,
+                float(np.mean(r[keep])) / (1.0 - lii) ** 2,
+                np.sqrt(np.mean(r[keep])) / (1.0 - lii),
+            )
+            for (n, H, lii), r in zip(cands, part, strict=True)
+        ]
+        n, H, gcv, noise = min(scores, key=lambda s: s[2])
+        out.append(Choice(n, H, gcv, float(noise), tuple((a, b, c) for a, b, c, _ in scores)))
+    return tuple(out)
 
 
 def choose_each(

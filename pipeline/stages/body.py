@@ -45,7 +45,7 @@ from ..body import (
 )
 from ..config import TrialConfig
 from ..errors import TrialError
-from ..harmonic import HARMONICS, WINDOWS_WINGBEATS, Choice, choose
+from ..harmonic import HARMONICS, WINDOWS_WINGBEATS, Choice, choose, choose_many
 from ..runner import Context, Stage, StageResult, Table
 from ..smoothing import lowess, window_samples
 from ..wingbeat import BAND_HZ, WingbeatEstimate, estimate_wingbeat
@@ -259,10 +259,10 @@ def _choices(cfg: TrialConfig, m: Measured, hz: float) -> tuple[Choice, Choice |
     and the centre of mass (None without one). ValueError when no candidate fits."""
     dt = 1.0 / cfg.fps
     wins = np.maximum(np.round(np.asarray(WINDOWS_WINGBEATS) * cfg.fps / hz), 7)
-    orient = choose(continuous_quaternion(m.R_LB), dt, hz, wins, HARMONICS)
-    com = None
-    if np.isfinite(m.com).any():
-        com = choose(m.com, dt, hz, wins, HARMONICS)
+    q = continuous_quaternion(m.R_LB)
+    if not np.isfinite(m.com).any():
+        return choose(q, dt, hz, wins, HARMONICS), None
+    orient, com = choose_many([q, m.com], dt, hz, wins, HARMONICS)
     return orient, com
 
 

@@ -12,6 +12,7 @@ import pytest
 from dfpipe.pipeline.harmonic import (
     choose,
     choose_each,
+    choose_many,
     harmonic_smooth,
     max_harmonics,
     n_params,
@@ -140,6 +141,25 @@ def test_choose_each_is_choose_per_record():
         one = choose(recs[:, n], DT, HZ, windows, (0, 1, 2))
         assert (win[n], H[n]) == (one.window, one.harmonics)
     assert win[2] > win[0]  # more noise, a longer window
+
+
+def test_choose_many_is_choose_per_array():
+    """One pass over the candidates for several arrays (the body's quaternion and centre of
+    mass) gives each the choice, score and noise ``choose`` gives it alone."""
+    rng = np.random.default_rng(8)
+    t = np.arange(600) * DT
+    y = _signal(t)[0]
+    a = np.stack([y + rng.normal(0, 1e-3, t.size), -y + rng.normal(0, 1e-3, t.size)], axis=1)
+    b = (3 * y + rng.normal(0, 0.3, t.size))[:, None] * np.ones(3)
+    a[200:215] = b[200:215] = np.nan
+    windows = np.round(np.array([0.5, 1, 2, 3, 6]) * FPS / HZ)
+    many = choose_many([a, b], DT, HZ, windows, (0, 1, 2))
+    for arr, got in zip((a, b), many, strict=True):
+        one = choose(arr, DT, HZ, windows, (0, 1, 2))
+        assert (got.window, got.harmonics) == (one.window, one.harmonics)
+        assert got.gcv == pytest.approx(one.gcv, rel=1e-12)
+        assert got.noise == pytest.approx(one.noise, rel=1e-12)
+    assert many[1].window > many[0].window  # more noise, a longer window
 
 
 def test_series_sharing_gaps_reuse_the_row_solves_exactly():
