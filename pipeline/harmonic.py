@@ -187,21 +187,25 @@ def _row_solvers(A: np.ndarray, E: np.ndarray) -> np.ndarray:
     return G
 
 
-#: Row solvers of the last few gap patterns (``_cached_solvers``): the quaternion and the
+#: Row solvers of the last gap patterns (``_cached_solvers``): the quaternion and the
 #: Euler angles of a trial share their gaps and settings, so the second series reuses the
-#: first's per-row solves. Few entries: each holds (rows, 3, P) floats.
-_SOLVERS: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
-_SOLVERS_MAX = 4
+#: first's per-row solves. Two entries (the orientation's and the centre of mass's): each
+#: holds (rows, 3, P) floats, 24 MB for 100,000 frames with gaps in every window. The end
+#: windows' (half a window of rows each, two per series) are kept apart, four of them.
+_SOLVERS: dict[str, dict[tuple, tuple]] = {"mid": {}, "end": {}}
+_SOLVERS_MAX = {"mid": 2, "end": 4}
 
 
-def _cached_solvers(key: tuple, build) -> tuple[np.ndarray, np.ndarray]:
-    """(rows, G) for ``key`` (settings and the validity mask's bytes), from ``build()``."""
-    hit = _SOLVERS.pop(key, None)
+def _cached_solvers(key: tuple, build) -> tuple:
+    """(rows, G) for ``key`` (its kind "mid" or "end", the settings and the validity
+    mask's bytes), from ``build()`` unless one of the last few keys of its kind."""
+    cache = _SOLVERS[key[0]]
+    hit = cache.pop(key, None)
     if hit is None:
         hit = build()
-        while len(_SOLVERS) >= _SOLVERS_MAX:
-            _SOLVERS.pop(next(iter(_SOLVERS)))
-    _SOLVERS[key] = hit  # most recent last
+        while len(cache) >= _SOLVERS_MAX[key[0]]:
+            cache.pop(next(iter(cache)))
+    cache[key] = hit  # most recent last
     return hit
 
 

@@ -176,7 +176,8 @@ def test_series_sharing_gaps_reuse_the_row_solves_exactly():
     y2 = np.cos(4 * np.pi * hz * t) - 3 * t + rng.normal(0, 0.01, F)
     y1[gaps] = y2[gaps] = np.nan
     a, b = (harmonic_smooth(y, dt, 301, hz, 2) for y in (y1, y2))
-    harmonic._SOLVERS.clear()
+    for cache in harmonic._SOLVERS.values():
+        cache.clear()
     both = harmonic_smooth(np.stack([y1, y2], axis=1), dt, 301, hz, 2)
     for k in ("value", "d1", "d2"):
         ref = getattr(both, k)
