@@ -1,7 +1,7 @@
 """Accuracy of `dfpipe run` against the generator's truth, per seed (issue 13).
 
     python workflows/bench_accuracy.py [--seeds 0 1 2] [--cases small immelmann large02 large01]
-        [--body-method wingbeat|lowess] [--frames N]
+        [--body-method wingbeat|lowess] [--frames N] [--anatomy-frames N] [--hinge-symmetry]
 
 For each case and seed: a synthetic trial (``dfpipe.pipeline.synth.make_trial``), the full
 `dfpipe run`, and the errors of body.parquet, hinges.parquet and wings.parquet against the
@@ -13,7 +13,12 @@ truth. Printed as one table row per case × seed. Errors over the central 90 % o
 - hinge: largest hinge error over the four wings, mm;
 - stroke/dev/pitch: RMS over the four wings at the mid station (span station in the
   two-marker layout), deg;
-- t_body / t_wings: the stages' seconds from the manifest.
+- t_body / t_wings: the stages' seconds from the manifest;
+- tpl: the anatomy template's own orientation error (geodesic, deg; every frame shares it)
+  and tpl_se its standard error as the manifest reports it (template_orientation_se_deg).
+
+``--anatomy-frames`` changes how many still frames the anatomy scene has (the generator's
+100 by default): the template's error, which no smoother removes, shrinks as 1/√N.
 
 Cases: ``small`` (small arena, true DLT, 0.4 px, 600 frames), ``immelmann`` (the same, pitch
 through 90°), ``large02`` / ``large01`` (large arena, 3D tracks at 200 fps, 0.2 / 0.1 mm).
@@ -31,7 +36,11 @@ import numpy as np
 import pandas as pd
 from scipy.spatial.transform import Rotation
 
+from dfpipe.pipeline.body import body_axes, fit_rigid, to_yframe
 from dfpipe.pipeline.cli import main as dfpipe_main
+from dfpipe.pipeline.config import load_trial
+from dfpipe.pipeline.runner import Context
+from dfpipe.pipeline.stages.body import measure as measure_body
 from dfpipe.pipeline.synth import make_trial, write_trial
 
 CASES = {
@@ -81,24 +90,51 @@ def measure(trial: Path, truth: Path) -> dict:
         row[key] = float(_rms(m[col] - m[f"{col}_true"]))
     man = json.loads((trial / "dfpipe" / "manifest.json").read_text())
     st = {s["name"]: s for s in man["stages"]}
+    row["tpl"] = _template_error(trial, truth)
+    row["tpl_se"] = st["body"]["summary"].get("template_orientation_se_deg")
     row["t_body"] = st["body"].get("seconds", np.nan)
     row["t_wings"] = st["wings"].get("seconds", np.nan)
     return row
 
 
-def run_case(case: str, seed: int, base: Path, body_method: str | None, frames: int | None):
+def _template_error(trial: Path, truth: Path) -> float:
+    """Geodesic error (deg) of the body orientation the run's template gives an exact
+    y-frame: the constant part of every frame's orientation error."""
+    cfg = load_trial(trial)
+    tpl = measure_body(Context(cfg, trial / "dfpipe", log=lambda msg: None)).template
+    bf = json.loads((truth / "truth.json").read_text())["body_frame"]
+    Y = np.array(bf["yframe"])
+    lm = to_yframe(np.array([bf[k] for k in ("FL", "FR", "R")]), Y)
+    R_fit, _, _ = fit_rigid(tpl.yframe, to_yframe(Y, Y)[None])
+    off = body_axes(*lm).T @ R_fit[0] @ body_axes(*tpl.landmarks[:3])
+    return float(np.degrees(Rotation.from_matrix(off).magnitude()))
+
+
+def run_case(
+    case: str,
+    seed: int,
+    base: Path,
+    body_method: str | None,
+    frames: int | None,
+    anatomy_frames: int | None = None,
+    hinge_symmetry: bool = False,
+):
     preset, kw = CASES[case]
     kw = dict(kw)
     if frames:
         kw["n_frames"] = frames
+    if anatomy_frames:
+        kw["n_anatomy_frames"] = anatomy_frames
     trial, truth = write_trial(make_trial(preset, seed=seed, **kw), base / f"{case}-{seed}")
+    toml = (trial / "trial.toml").read_text()
     if body_method is not None:
-        toml = (trial / "trial.toml").read_text()
         if "[smoothing]" in toml:
             toml = re.sub(r"\[smoothing\]\n", f'[smoothing]\nbody_method = "{body_method}"\n', toml)
         else:
             toml += f'\n[smoothing]\nbody_method = "{body_method}"\n'
-        (trial / "trial.toml").write_text(toml)
+    if hinge_symmetry:
+        toml = toml.replace("[wings.LF]", "[wings]\nhinge_symmetry = true\n\n[wings.LF]", 1)
+    (trial / "trial.toml").write_text(toml)
     assert dfpipe_main(["run", str(trial), "--quiet"]) == 0
     return measure(trial, truth)
 
@@ -109,12 +145,22 @@ def main() -> None:
     ap.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
     ap.add_argument("--body-method", default=None, help="[smoothing] body_method to write")
     ap.add_argument("--frames", type=int, default=None, help="override n_frames")
+    ap.add_argument("--anatomy-frames", type=int, default=None, help="override n_anatomy_frames")
+    ap.add_argument("--hinge-symmetry", action="store_true", help="[wings] hinge_symmetry = true")
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for case in args.cases:
             for seed in args.seeds:
-                r = run_case(case, seed, Path(tmp), args.body_method, args.frames)
+                r = run_case(
+                    case,
+                    seed,
+                    Path(tmp),
+                    args.body_method,
+                    args.frames,
+                    args.anatomy_frames,
+                    args.hinge_symmetry,
+                )
                 rows.append({"case": case, "seed": seed, **r})
                 print(f"{case} seed {seed} done", flush=True)
     pd.set_option("display.width", 250)
