@@ -102,20 +102,29 @@ def _evaluators(h: np.ndarray, harmonics: int, cps: float) -> np.ndarray:
 
 @functools.lru_cache(maxsize=64)
 def _interior(n: int, harmonics: int, cps: float):
-    """The centred window's tricube weights (n,), design (n, P), moment kernels (P, P, n),
-    the gap-free smoother's kernels (3, n) and L_ii (its own-sample weight). Cached."""
+    """The centred window's tricube weights (n,), design (n, P), the gap-free smoother's
+    kernels (3, n) and L_ii (its own-sample weight). Cached (GCV scores every candidate)."""
     half = (n - 1) // 2
     k = np.arange(-half, half + 1, dtype=float)
     h = np.array(half + 1.0)
     w = _tricube(k / h)
     X = _basis(k, h, harmonics, cps)  # (n, P)
-    mom = w * X.T[:, None, :] * X.T[None, :, :]  # (P, P, n)
-    A = mom.sum(axis=2)
+    A = (X.T * w) @ X
     E = _evaluators(h, harmonics, cps)
     L = E @ np.linalg.solve(A, X.T * w)  # (3, n)
-    for a in (w, X, mom, L):
+    for a in (w, X, L):
         a.flags.writeable = False
-    return w, X, mom, L, float(L[0, half])
+    return w, X, L, float(L[0, half])
+
+
+@functools.lru_cache(maxsize=8)
+def _moments(n: int, harmonics: int, cps: float) -> np.ndarray:
+    """The moment kernels w·X_p·X_q (P, P, n) of the centred window, for windows with gaps
+    (only the chosen settings need them). Cached."""
+    w, X, _, _ = _interior(n, harmonics, cps)
+    mom = w * X.T[:, None, :] * X.T[None, :, :]
+    mom.flags.writeable = False
+    return mom
 
 
 @functools.lru_cache(maxsize=64)
@@ -126,8 +135,8 @@ def _edge(n: int, harmonics: int, cps: float):
     functions of j for every i (a shift of a polynomial is a polynomial, of a sinusoid a
     sinusoid), so one design X (n, P) over j serves every row; only the tricube weights
     W (half, n) and the evaluators E (half, 3, P) (value, d/dj, d²/dj² at j = i) differ.
-    Then every row's normal matrix is one product W @ XX, XX (n, P²) the column products.
-    Returns W, X, XX, E and the gap-free rows' kernels L (half, 3, n).
+    Then every row's normal matrix is one product W @ XX, XX (n, P²) the column products
+    (with a validity mask, (W · mask) @ XX). Returns W, X, XX, E.
     """
     half = (n - 1) // 2
     i = np.arange(half)[:, None]
@@ -156,13 +165,9 @@ def _edge(n: int, harmonics: int, cps: float):
         E[:, 0, a], E[:, 1, a], E[:, 2, a] = cos[:half], -w * sin[:half], -(w**2) * cos[:half]
         E[:, 0, b], E[:, 1, b], E[:, 2, b] = sin[:half], w * cos[:half], -(w**2) * sin[:half]
     XX = (X[:, :, None] * X[:, None, :]).reshape(n, P * P)
-    A = (W @ XX).reshape(half, P, P)
-    # E A⁻¹ Xᵀ W per row, by solving for E (3 right-hand sides) rather than for Xᵀ W (n).
-    Z = np.linalg.solve(A, E.transpose(0, 2, 1))  # (half, P, 3); A is symmetric
-    L = (Z.transpose(0, 2, 1) @ X.T) * W[:, None, :]
-    for a_ in (W, X, XX, E, L):
+    for a_ in (W, X, XX, E):
         a_.flags.writeable = False
-    return W, X, XX, E, L
+    return W, X, XX, E
 
 
 def _row_solvers(A: np.ndarray, E: np.ndarray) -> np.ndarray:
@@ -225,7 +230,7 @@ def _fit(y: np.ndarray, n: int, harmonics: int, cps: float, min_points: int) -> 
     out = np.full((3, F, K), np.nan)
     if F < n:
         return out
-    w, X, mom, L, _ = _interior(n, harmonics, cps)
+    w, X, L, _ = _interior(n, harmonics, cps)
     csum = np.concatenate([np.zeros((1, K)), np.cumsum(valid, axis=0)])
     rows = slice(half, F - half)
     count = csum[n:] - csum[: F - n + 1]  # (F', K) valid samples per centred window
@@ -248,7 +253,9 @@ def _fit(y: np.ndarray, n: int, harmonics: int, cps: float, min_points: int) -> 
                 def build(c0=c0):
                     r = np.flatnonzero(part[:, c0])
                     # A[p, q] at each row: correlation of the mask with w·X_p·X_q.
-                    Am = _correlate(g[:, [c0]], mom.reshape(P * P, n))[:, half + r, 0]
+                    Am = _correlate(g[:, [c0]], _moments(n, harmonics, cps).reshape(P * P, n))[
+                        :, half + r, 0
+                    ]
                     return r, _row_solvers(Am.T.reshape(-1, P, P), Em)
 
                 key = ("mid", n, harmonics, cps, min_points, valid[:, c0].tobytes())
@@ -258,7 +265,7 @@ def _fit(y: np.ndarray, n: int, harmonics: int, cps: float, min_points: int) -> 
                 Bm = _correlate(y0[:, cs], (w * X.T))[:, half + r]  # (P, R, Kc)
                 out[:, half + r[:, None], cs[None, :]] = _apply(G, np.moveaxis(Bm, 1, 0))
     # The ends: windows 0…n−1 and F−n…F−1, per-row asymmetric fits.
-    We, Xe, XXe, Ee, Le = _edge(n, harmonics, cps)
+    We, Xe, XXe, Ee = _edge(n, harmonics, cps)
     for seg, rows_e, flip in (
         (slice(0, n), np.arange(half), False),
         (slice(F - n, F), np.arange(F - 1, F - half - 1, -1), True),
@@ -271,12 +278,7 @@ def _fit(y: np.ndarray, n: int, harmonics: int, cps: float, min_points: int) -> 
         for u_i in range(len(first)):
             cs = np.flatnonzero(inv == u_i)
             ok = valid[rows_e][:, cs] & (gs[:, cs[0]].sum() >= min_points)
-            if gs[:, cs[0]].all():  # a gap-free end window: fixed kernels
-                sub = (Le @ ys[:, cs]).transpose(1, 0, 2)  # (3, half, Kc)
-                if flip:
-                    sub[1] *= -1.0
-                out[:, rows_e[:, None], cs[None, :]] = np.where(ok, sub, np.nan)
-                continue
+            # Gap-free or not, one path: E A⁻¹ per row (cached per mask), then the moments.
             Wg = We * gs[:, cs[0]][None, :]  # (half, n): the rows' weights on valid samples
             key = ("end", n, harmonics, cps, gs[:, cs[0]].tobytes())
             _, G = _cached_solvers(
@@ -355,7 +357,7 @@ def _scores(
     cps = float(hz) * dt
     top = max_harmonics(1.0 / dt, hz)
     cands = [
-        (n, H, _interior(n, H, cps)[4])
+        (n, H, _interior(n, H, cps)[3])
         for H in harmonics
         if H <= top
         for n in sorted({int(w) | 1 for w in windows})
@@ -377,7 +379,7 @@ def _scores(
     nfft = scipy.fft.next_fast_len(F + 2 * half, real=True)
     Y = scipy.fft.rfft(filled, nfft, axis=0)
     for j, (n, H, _) in enumerate(cands):
-        kern = _interior(n, H, cps)[3][0]
+        kern = _interior(n, H, cps)[2][0]
         hk = (n - 1) // 2
         fit = scipy.fft.irfft(Y * scipy.fft.rfft(kern[::-1], nfft)[:, None], nfft, axis=0)
         r = np.where(keep, y0 - fit[hk : hk + F], 0.0)
