@@ -408,6 +408,25 @@ def test_default_noise_against_truth(noisy):
     assert (np.abs(offset) <= 3 * se).all(), (offset, se)
 
 
+def test_euler_angles_within_0_3_deg_given_enough_anatomy_frames(tmp_path):
+    """Issue 13's 0.3° on the Euler angles is limited by the anatomy template (see
+    docs/body-smoothing.md): seed 4 misses it with the generator's 100 still frames (roll
+    0.36°, the template alone 0.31°) and meets it with 400, whose template error is half.
+    The manifest's standard error says so beforehand: 0.21° (100 frames) → 0.11° (400)."""
+    trial, truth = _trial(
+        tmp_path, "anat400", seed=4, n_frames=600, calibration="dlt", n_anatomy_frames=400
+    )
+    got, ref = _read(trial, truth)
+    c = _central(len(got))
+    err = _rms((got[ANGLES].to_numpy() - ref[ANGLES].to_numpy())[c])
+    assert err.max() <= 0.3, err  # measured 0.165 / 0.093 / 0.157°
+    man = json.loads((trial / "dfpipe" / "manifest.json").read_text())
+    summ = next(e for e in man["stages"] if e["name"] == "body")["summary"]
+    assert 0.08 <= summ["template_orientation_se_deg"] <= 0.14  # measured 0.109°
+    offset = np.degrees(_template_offset(trial, truth).magnitude())
+    assert offset <= 2.5 * summ["template_orientation_se_deg"]  # measured 0.098°
+
+
 def test_wingbeat_estimated_when_absent(noisy, tmp_path):
     trial, _ = noisy
     t = _copy(trial, tmp_path / "no-hz")
