@@ -45,7 +45,7 @@ from ..body import (
 )
 from ..config import TrialConfig
 from ..errors import TrialError
-from ..harmonic import HARMONICS, WINDOWS_WINGBEATS, Choice, choose
+from ..harmonic import HARMONICS, WINDOWS_WINGBEATS, Choice, choose, choose_many
 from ..runner import Context, Stage, StageResult, Table
 from ..smoothing import lowess, window_samples
 from ..wingbeat import BAND_HZ, WingbeatEstimate, estimate_wingbeat
@@ -263,10 +263,10 @@ def _choices(cfg: TrialConfig, m: Measured, hz: float) -> tuple[Choice, Choice |
     and the centre of mass (None without one). ValueError when no candidate fits."""
     dt = 1.0 / cfg.fps
     wins = np.maximum(np.round(np.asarray(WINDOWS_WINGBEATS) * cfg.fps / hz), 7)
-    orient = choose(continuous_quaternion(m.R_LB), dt, hz, wins, HARMONICS)
-    com = None
-    if np.isfinite(m.com).any():
-        com = choose(m.com, dt, hz, wins, HARMONICS)
+    q = continuous_quaternion(m.R_LB)
+    if not np.isfinite(m.com).any():
+        return choose(q, dt, hz, wins, HARMONICS), None
+    orient, com = choose_many([q, m.com], dt, hz, wins, HARMONICS)
     return orient, com
 
 
@@ -318,6 +318,14 @@ def _marker_noise(m: Measured) -> float | None:
     if r2.size == 0:
         return None
     return float(np.sqrt(np.median(r2) / _CHI2_3_MEDIAN_OVER_3))
+
+
+def _rounded_deg(rad: np.ndarray) -> Any:
+    """rad → degrees rounded for the manifest (None for NaN: one anatomy frame)."""
+    deg = np.round(np.degrees(np.asarray(rad, dtype=float)), 4)
+    if deg.ndim == 0:
+        return float(deg) if np.isfinite(deg) else None
+    return [float(d) if np.isfinite(d) else None for d in deg]
 
 
 def _table(m: Measured, k: BodyKinematics) -> pd.DataFrame:
@@ -389,6 +397,9 @@ def compute(ctx: Context) -> StageResult:
         **info,
         "anatomy_frames_used": m.template.n_frames,
         "template_rms": round(m.template.rms, 6),
+        # The anatomy frames' noise floor: every frame's orientation shares this error.
+        "template_rotation_se_deg": _rounded_deg(m.template.rotation_se),
+        "template_orientation_se_deg": _rounded_deg(np.sqrt(np.sum(m.template.rotation_se**2))),
         "yframe_fit_rms_median": float(np.nanmedian(m.fit_rms)) if n_missing < len(df) else None,
         "marker_noise_estimated": _marker_noise(m),
         "com_source": (
