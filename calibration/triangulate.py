@@ -377,7 +377,10 @@ def triangulate(
             # Screen: a view's m² is (nearly) the drop in the point's σ-normalised sum of
             # squares when it is left out, so only points whose sum exceeds (a margin
             # under) AUTO_K² can hold an outlier (a few per cent of clean points).
-            q = np.nansum(np.where(w > 0, d / np.fmax(np.nan_to_num(sigma), 1e-9), 0.0) ** 2, 1)
+            z = d / np.fmax(np.nan_to_num(sigma), 1e-9)  # one (N, C) temporary, in place
+            z[~(w > 0)] = 0.0
+            q = np.nansum(np.square(z, out=z), 1)
+            del z
             screen = np.flatnonzero(many & ~(q <= (_SCREEN * AUTO_K) ** 2))
             e_px, m = _deleted_residuals(L, clean, w, screen, np.nan_to_num(sigma))
             candidates = np.zeros(w.shape, bool)
