@@ -12,12 +12,20 @@ from __future__ import annotations
 
 import multiprocessing
 import os
+import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import TypeVar
 
-__all__ = ["THREAD_VARS", "capped_threads", "default_jobs", "process_pool", "thread_map"]
+__all__ = [
+    "THREAD_VARS",
+    "capped_threads",
+    "default_jobs",
+    "in_thread_map",
+    "process_pool",
+    "thread_map",
+]
 
 T = TypeVar("T")
 U = TypeVar("U")
@@ -62,6 +70,15 @@ def process_pool(jobs: int) -> Iterator[ProcessPoolExecutor]:
         yield pool
 
 
+_local = threading.local()
+
+
+def in_thread_map() -> bool:
+    """Whether this code runs inside ``thread_map``'s workers (which already use the
+    cores: nested work should not split itself again)."""
+    return getattr(_local, "busy", False)
+
+
 def thread_map(fn: Callable[[U], T], items: Sequence[U]) -> list[T]:
     """``[fn(x) for x in items]``, in at most one thread per core.
 
@@ -69,8 +86,13 @@ def thread_map(fn: Callable[[U], T], items: Sequence[U]) -> list[T]:
     failing item, in the order of ``items``, raises its error, as the loop would.
     """
     workers = min(len(items), default_jobs())
-    if workers <= 1:
+    if workers <= 1 or in_thread_map():
         return [fn(x) for x in items]
+
+    def run(x: U) -> T:
+        _local.busy = True
+        return fn(x)
+
     with ThreadPoolExecutor(workers) as pool:
-        futures = [pool.submit(fn, x) for x in items]
+        futures = [pool.submit(run, x) for x in items]
     return [f.result() for f in futures]

@@ -51,7 +51,7 @@ import pandas as pd
 from .errors import TrialError
 from .fsguard import read_input
 from .io import atomic_write
-from .parallel import default_jobs, thread_map
+from .parallel import default_jobs, in_thread_map, thread_map
 
 __all__ = [
     "PointTable",
@@ -373,7 +373,8 @@ def _fast_rows(path: Path, header_lines: int = 1) -> tuple[str, np.ndarray] | No
     header, start, stop = span
     K = header.count(",") + 1
     names = [f"c{j}" for j in range(K)]
-    n = min(default_jobs(), (stop - start) // _SPLIT_BYTES)
+    # one piece per core, unless the cores already read other files (DeepLabCut's cameras)
+    n = 1 if in_thread_map() else min(default_jobs(), (stop - start) // _SPLIT_BYTES)
     values = None
     try:
         if n >= 2:
@@ -386,7 +387,7 @@ def _fast_rows(path: Path, header_lines: int = 1) -> tuple[str, np.ndarray] | No
                 r0 = int(offsets[i])
                 with open(path, "rb") as fh:
                     try:
-                        _, end, nulls = _fill(_reader(fh, a, b, names, False), values, r0, False)
+                        _, end, nulls = _fill(_reader(fh, a, b, names, True), values, r0, False)
                     except _MoreRows:
                         return 1, 0
                 return end - r0 - k, nulls  # 0: as many rows as lines
