@@ -168,6 +168,14 @@ def read_tracks(cfg: TrialConfig) -> PointTable:
         reader = {"dltdv": dltdv.read_xypts, "dltdv-tsv": dltdv_tsv.read, "argus": argus.read}
         tab = reader[src.format](src.files[0], cfg.cameras.n)
         return PointTable(cfg.tracks, tab.data, tuple(tab.names))
+    if src.format == "dlc" and src.pixel_offsets is None and not any(src.frame_offsets or ()):
+        stacked = dlc.read_stacked(list(src.files), src.bodyparts, src.likelihood_min)
+        if stacked is not None:
+            data, names = stacked
+            if cfg.cameras.origin == "bottom-left":
+                heights = np.array([h for _, h in cfg.cameras.image_size], dtype=float)
+                data[..., 1] = heights[:, None].T - data[..., 1]  # (F, P, C) − (1, C)
+            return PointTable(cfg.tracks, data, tuple(names))
     cams, names = _per_camera(cfg)
     cams = _add_pixel_offsets(cfg, cams)
     if src.format == "dlc" and cfg.cameras.origin == "bottom-left":

@@ -33,7 +33,7 @@ from ..errors import TrialError
 from ..parallel import thread_map
 from .cache import memo, memo_all
 
-__all__ = ["DlcCamera", "read", "read_all", "read_header"]
+__all__ = ["DlcCamera", "read", "read_all", "read_header", "read_stacked"]
 
 _LEVELS = ("scorer", "bodyparts", "coords")
 _COORDS = ("x", "y", "likelihood")
@@ -320,12 +320,31 @@ def read_all(
     return [first, *thread_map(lambda t: _camera(t, names, likelihood_min), tables[1:])]
 
 
-def _camera(
-    t: _Raw,
-    bodyparts: tuple[str, ...] | None,
-    likelihood_min: float,
-    where_key: str = "[tracks] bodyparts",
-) -> DlcCamera:
+def read_stacked(
+    paths: list[Path], bodyparts: tuple[str, ...] | None = None, likelihood_min: float = 0.9
+) -> tuple[np.ndarray, tuple[str, ...]] | None:
+    """``read_all`` as one (F, P, C, 2) array (each camera written into its slice in its
+    own thread, no stacked copy) and the point names; None when the files' frame counts
+    differ (then ``read_all``)."""
+    tables = memo_all("dlc-table", [Path(p) for p in paths], _load)
+    if len({len(t.index) for t in tables}) != 1:
+        return None
+    names = _pick(tables[0], bodyparts, "[tracks] bodyparts")[1]
+    for t in tables[1:]:
+        _pick(t, bodyparts or names, "[tracks] bodyparts")  # every file's error first
+    out = np.empty((len(tables[0].index), len(names), len(tables), 2))
+
+    def fill(c: int) -> None:
+        _camera(tables[c], bodyparts or names, likelihood_min, out=out[:, :, c])
+
+    thread_map(fill, range(len(tables)))
+    return out, names
+
+
+def _pick(
+    t: _Raw, bodyparts: tuple[str, ...] | None, where_key: str
+) -> tuple[list[int], tuple[str, ...]]:
+    """The bodypart columns (indices into the file's) and names of the points, in order."""
     names = list(t.bodyparts)
     if bodyparts is None:
         pick = list(range(len(names)))
@@ -340,9 +359,23 @@ def _camera(
                 f"{', '.join(names)}",
             )
         pick = [pos[b] for b in bodyparts]
-    v = t.values.reshape(len(t.index), len(names), 3)
-    if pick != list(range(len(names))):
+    return pick, tuple(names[i] for i in pick)
+
+
+def _camera(
+    t: _Raw,
+    bodyparts: tuple[str, ...] | None,
+    likelihood_min: float,
+    where_key: str = "[tracks] bodyparts",
+    out: np.ndarray | None = None,
+) -> DlcCamera:
+    """The camera's points (F, P, 2), written into ``out`` when given."""
+    pick, names = _pick(t, bodyparts, where_key)
+    v = t.values.reshape(len(t.index), len(t.bodyparts), 3)
+    if pick != list(range(len(t.bodyparts))):
         v = v[:, pick]
-    data = v[..., :2].copy()
-    data[~(v[..., 2] >= likelihood_min)] = np.nan  # a NaN likelihood too: missing
-    return DlcCamera(t.path, data, tuple(names[i] for i in pick))
+    if out is None:
+        out = np.empty(v.shape[:2] + (2,))
+    out[...] = v[..., :2]
+    out[~(v[..., 2] >= likelihood_min)] = np.nan  # a NaN likelihood too: missing
+    return DlcCamera(t.path, out, names)
