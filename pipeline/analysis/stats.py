@@ -63,18 +63,20 @@ def phase_average(
             for i, j, ta, te in zip(lo, hi, a, e, strict=True):  # one spline per half-stroke
                 seg, ys = t[i:j], y[i:j]
                 out = np.full((n, len(cols)), np.nan)
-                for c in range(len(cols)):
-                    ok = np.isfinite(ys[:, c])
+                tq = ta + grid * (te - ta)
+                fin = np.isfinite(ys)
+                # Columns with the same finite samples (usually all: a wing's angles come
+                # from one pose) share one spline fit over their stacked values.
+                for ok, cs in _same_masks(fin):
                     if ok.sum() >= _MIN_SAMPLES:
-                        tq = ta + grid * (te - ta)
-                        v = CubicSpline(seg[ok], ys[ok, c])(tq)
+                        v = CubicSpline(seg[ok], ys[np.ix_(ok, cs)], axis=0)(tq)
                         # The sub-frame reversal times lie up to a frame beyond the samples;
                         # farther (an end inside a gap) a cubic would be extrapolated into
                         # invented values: NaN there.
                         ts = seg[ok]
                         reach = 1.5 * dt
                         v[(tq < ts[0] - reach) | (tq > ts[-1] + reach)] = np.nan
-                        out[:, c] = v
+                        out[:, cs] = v
                 if np.isfinite(out).any():
                     curves.setdefault((key[1], key[2], half), []).append(out)
     rows = []
@@ -96,6 +98,14 @@ def phase_average(
         empty |= {f"{c}_{s}": [] for c in cols for s in ("mean", "sd")}
         return pd.DataFrame({**empty, "n_halfstrokes": []})
     return pd.concat(rows, ignore_index=True)
+
+
+def _same_masks(fin: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Columns of a finite mask (N, C) grouped by identical masks: [(mask (N,), columns)]."""
+    groups: dict[bytes, tuple[np.ndarray, list[int]]] = {}
+    for c in range(fin.shape[1]):
+        groups.setdefault(fin[:, c].tobytes(), (fin[:, c], []))[1].append(c)
+    return [(ok, np.array(cs)) for ok, cs in groups.values()]
 
 
 ASYM_COLUMNS = (

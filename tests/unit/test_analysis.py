@@ -81,6 +81,21 @@ def test_phase_average_does_not_extrapolate_into_a_gap():
     assert np.abs(d["pitch_deg_mean"] - (30 + 10 * u)).max() < 1e-3
 
 
+def test_phase_average_columns_are_fitted_as_if_alone():
+    # Columns with the same finite samples share one spline fit; a column with its own
+    # gaps (here pitch only) gets its own. Either way each column comes out as when it is
+    # averaged alone.
+    wings, beats = _tables(noise=0.5)
+    wings.loc[wings.index[[30, 31, 200, 201, 202]], "pitch_deg"] = np.nan
+    cols = ("stroke_deg", "deviation_deg", "pitch_deg")
+    pa = phase_average(wings, beats, n=30, columns=cols)
+    for c in cols:
+        one = phase_average(wings, beats, n=30, columns=(c,))
+        for s in ("mean", "sd"):
+            np.testing.assert_allclose(pa[f"{c}_{s}"], one[f"{c}_{s}"], rtol=1e-12, atol=1e-12)
+    assert pa["pitch_deg_mean"].notna().all()
+
+
 def test_phase_average_sd_is_the_noise_across_trials():
     parts = [_tables(n_beats=20, noise=1.0, trial=f"t{k}", seed=k) for k in range(3)]
     wings = pd.concat([p[0] for p in parts])
