@@ -4,7 +4,7 @@
     dfpipe validate TRIAL
     dfpipe init FOLDER [--fps N] [--force]
     dfpipe export-dlt TRIAL FILE [--out DIR]
-    dfpipe report TRIAL [--out DIR]
+    dfpipe report TRIAL [--out DIR] [--jobs 1|2]
     dfpipe overlay TRIAL --camera NAME --video FILE [--frames a:b] --out FILE
     dfpipe synth OUT [--preset small-arena|large-arena] [--seed N] [...]
     dfpipe bench angular-velocity [--repeats 500] [--seed N] [--out DIR]
@@ -165,7 +165,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
             raise TrialError(None, "--out", "a dataset's page is written into the dataset")
         print(f"dataset report → {write_dataset_report(args.target)}")
         return 0
-    print(f"report → {write_trial_report(args.target, args.out)}")
+    print(f"report → {write_trial_report(args.target, args.out, jobs=args.jobs)}")
     return 0
 
 
@@ -324,6 +324,12 @@ def build_parser() -> argparse.ArgumentParser:
         "(holds trials.parquet: one page for all its trials)",
     )
     q.add_argument("--out", help="the trial's output folder, if not TRIAL/dfpipe")
+    q.add_argument(
+        "--jobs",
+        type=int,
+        choices=(1, 2),
+        help="processes drawing a trial's figures (default: 2 when two cores are there)",
+    )
     q.set_defaults(func=_cmd_report)
 
     o = sub.add_parser(

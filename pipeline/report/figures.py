@@ -8,14 +8,23 @@ state, no GUI backend, nothing left open between figures.
 from __future__ import annotations
 
 import base64
+import gc
 import io
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
 
 import numpy as np
 
 from ..errors import MissingExtra
 
-__all__ = ["Figure", "MissingMatplotlib", "figure", "png_base64", "require_matplotlib"]
+__all__ = [
+    "Figure",
+    "MissingMatplotlib",
+    "figure",
+    "gc_paused",
+    "png_base64",
+    "require_matplotlib",
+]
 
 INSTALL_HINT = "the report needs matplotlib: pip install 'dfpipe[report]'"
 DPI = 90
@@ -32,6 +41,23 @@ def require_matplotlib() -> None:
         import matplotlib  # noqa: F401
     except ImportError as exc:
         raise MissingMatplotlib(INSTALL_HINT) from exc
+
+
+@contextmanager
+def gc_paused() -> Iterator[None]:
+    """No cyclic garbage collection while the figures are drawn.
+
+    matplotlib makes hundreds of thousands of small objects per page, which set off a full
+    collection again and again (a fifth of the page's time); the figures' cycles are freed
+    by the collection after it.
+    """
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 def Figure(width: float, height: float):

@@ -11,7 +11,9 @@ from __future__ import annotations
 import html
 import json
 import math
-from collections.abc import Callable
+import os
+import sys
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -912,38 +914,120 @@ def render_page(title: str, header: str, P: _Page) -> str:
     )
 
 
-def build_trial_report(T: TrialTables) -> str:
-    """The page of one trial as an HTML string."""
+def _draw(T: TrialTables, names: Sequence[str]) -> list[dict[str, Any]]:
+    """The named sections of SECTIONS, each as {"name", "toc", "sections", "data"}."""
+    by_name = {sec.__name__: sec for sec in SECTIONS}
+    parts = []
+    with F.gc_paused():
+        for name in names:
+            P = _Page()
+            by_name[name](T, P)
+            parts.append({"name": name, "toc": P.toc, "sections": P.sections, "data": P.data})
+    return parts
+
+
+def build_trial_report(T: TrialTables, helper: _Helper | None = None) -> str:
+    """The page of one trial as an HTML string.
+
+    helper : a process already drawing ``HELPER_SECTIONS`` of the same tables (see
+    ``_Helper``); this process draws the rest, and the helper's sections too if it failed.
+    """
     F.require_matplotlib()
+    names = [sec.__name__ for sec in SECTIONS]
+    mine = [n for n in names if helper is None or n not in HELPER_SECTIONS]
+    parts = {p["name"]: p for p in _draw(T, mine)}
+    if helper is not None:
+        theirs = [n for n in names if n not in parts]
+        got = helper.result()
+        if got is None or [p["name"] for p in got] != theirs:
+            got = _draw(T, theirs)  # the same code here: a real error shows itself
+        parts |= {p["name"]: p for p in got}
     P = _Page()
-    for sec in SECTIONS:
-        sec(T, P)
+    for n in names:
+        P.toc += [tuple(x) for x in parts[n]["toc"]]
+        P.sections += parts[n]["sections"]
+        P.data |= parts[n]["data"]
     return render_page(f"dfpipe report: {T.manifest.get('trial', T.out_dir.name)}", _header(T), P)
 
 
-def write_trial_report(trial: str | Path, out: str | Path | None = None) -> Path:
+def _resolve(trial: str | Path, out: str | Path | None) -> tuple[Any, Path]:
+    """(TrialConfig or None, output folder) of ``write_trial_report``'s arguments."""
+    trial = Path(trial)
+    if (trial / "trial.toml").is_file() or trial.name == "trial.toml":
+        from ..config import load_trial
+
+        cfg = load_trial(trial)
+        return cfg, Path(out) if out else cfg.root / "dfpipe"
+    if (trial / "manifest.json").is_file():
+        return None, Path(out) if out else trial
+    raise TrialError(trial, None, "neither a trial folder (trial.toml) nor a dfpipe output folder")
+
+
+# A second process draws these when a second core is there: about half the page's drawing
+# time, and the only sections that need scipy.interpolate (phase_average) and
+# scipy.spatial (the flight path's axes), which the page's own process then never imports.
+HELPER_SECTIONS = ("_sec_flight", "_sec_wings", "_sec_planes", "_sec_wingbeats")
+
+
+class _Helper:
+    """``python -m dfpipe.pipeline.report.helper``: draws HELPER_SECTIONS of one trial's
+    tables in a new process, started before this one reads them, so its imports and
+    drawing overlap with ours; its sections come back as JSON on its stdout."""
+
+    def __init__(self, trial: Path, out: Path | None) -> None:
+        import subprocess
+
+        cmd = [sys.executable, "-m", "dfpipe.pipeline.report.helper", str(trial)]
+        cmd += [str(out) if out else "", ",".join(HELPER_SECTIONS)]
+        self.proc = subprocess.Popen(
+            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL
+        )
+
+    def result(self) -> list[dict[str, Any]] | None:
+        """Its sections, or None when it failed (this process then draws them)."""
+        out, _ = self.proc.communicate()
+        if self.proc.returncode != 0:
+            return None
+        try:
+            return json.loads(out)
+        except ValueError:
+            return None
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def _default_jobs() -> int:
+    try:
+        return min(2, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return min(2, os.cpu_count() or 1)
+
+
+def write_trial_report(
+    trial: str | Path, out: str | Path | None = None, *, jobs: int | None = None
+) -> Path:
     """Write ``report.html`` into the trial's output folder and return its path.
 
     trial : the trial folder (with trial.toml), or an output folder itself (holding
     manifest.json; the reprojection and wand figures then need trial.toml and are skipped).
     out : the trial's output folder when not TRIAL/dfpipe.
+    jobs : processes drawing the figures, 1 or 2 (default: 2 when this process may use two
+    cores). The page is the same either way.
     """
-    trial = Path(trial)
-    cfg = None
-    if (trial / "trial.toml").is_file() or trial.name == "trial.toml":
-        from ..config import load_trial
-
-        cfg = load_trial(trial)
-        out_dir = Path(out) if out else cfg.root / "dfpipe"
-    elif (trial / "manifest.json").is_file():
-        out_dir = Path(out) if out else trial
-    else:
-        raise TrialError(
-            trial, None, "neither a trial folder (trial.toml) nor a dfpipe output folder"
-        )
+    cfg, out_dir = _resolve(trial, out)
     F.require_matplotlib()
-    T = load_tables(out_dir, cfg)
-    page = build_trial_report(T)
+    helper = (
+        _Helper(Path(trial), Path(out) if out else None) if (jobs or _default_jobs()) > 1 else None
+    )
+    try:
+        T = load_tables(out_dir, cfg)
+        page = build_trial_report(T, helper)
+    finally:
+        if helper is not None:
+            helper.stop()
     path = out_dir / "report.html"
     with atomic_write(path) as tmp:
         tmp.write_text(page, encoding="utf-8")

@@ -225,3 +225,54 @@ def test_report_of_a_trial_never_run_is_bad_input(tmp_path, capsys):
     shutil.copytree(Path(__file__).parents[2] / "data" / "sample_trial", trial)
     assert main(["report", str(trial)]) == 2
     assert "run `dfpipe run` on the trial first" in capsys.readouterr().err
+
+
+def _page_parts(page: Path) -> tuple[str, list[tuple[int, int]]]:
+    """A page's text with its PNGs cut out, and the PNGs' (height, width)."""
+    import base64
+
+    import cv2
+
+    text = page.read_text()
+    pngs = re.findall(r'src="data:image/png;base64,([^"]+)"', text)
+    shapes = [
+        cv2.imdecode(np.frombuffer(base64.b64decode(b), np.uint8), cv2.IMREAD_COLOR).shape[:2]
+        for b in pngs
+    ]
+    return re.sub(r'src="data:image/png;base64,[^"]+"', 'src=""', text), shapes
+
+
+@pytest.mark.slow
+def test_page_is_the_same_drawn_by_one_or_two_processes(reported, tmp_path, monkeypatch):
+    from dfpipe.pipeline.report import trial as report_trial
+    from dfpipe.pipeline.report import write_trial_report
+
+    trial, _ = reported
+    drawn_here: list[str] = []
+    draw = report_trial._draw
+    monkeypatch.setattr(
+        report_trial, "_draw", lambda T, names: drawn_here.extend(names) or draw(T, names)
+    )
+    pages = {}
+    for jobs in (1, 2):
+        out = tmp_path / f"jobs{jobs}"
+        shutil.copytree(trial / "dfpipe", out)
+        drawn_here.clear()
+        pages[jobs] = write_trial_report(trial, out, jobs=jobs)
+    # With two processes this one drew only the sections the helper does not draw.
+    assert drawn_here and not set(drawn_here) & set(report_trial.HELPER_SECTIONS)
+    # A helper that fails (here: asked for a section it does not have) leaves its sections
+    # to the page's own process: the same page.
+    monkeypatch.setattr(
+        report_trial, "HELPER_SECTIONS", (*report_trial.HELPER_SECTIONS, "_sec_missing")
+    )
+    out = tmp_path / "failed-helper"
+    shutil.copytree(trial / "dfpipe", out)
+    pages["fallback"] = write_trial_report(trial, out, jobs=2)
+    one_text, one_shapes = _page_parts(pages[1])
+    assert len(one_shapes) >= 8
+    for k in (2, "fallback"):
+        text, shapes = _page_parts(pages[k])
+        assert page_data(pages[k]) == page_data(pages[1])
+        assert text.replace(str(pages[k].parent), "") == one_text.replace(str(pages[1].parent), "")
+        assert shapes == one_shapes
