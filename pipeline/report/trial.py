@@ -831,42 +831,82 @@ def _sec_wingbeats(T: TrialTables, P: _Page) -> None:
         return
     cols = [c[: -len("_mean")] for c in pa_.columns if c.endswith("_mean")]
     wings = [x for x in D.WINGS if x in set(pa_["wing"])]
+    stations = [s for s in STATIONS if s in set(pa_["station"])]
+    curves = {(str(k[0]), str(k[1])): g for k, g in pa_.groupby(["wing", "station"], sort=False)}
     fig, ax = F.figure(len(wings), len(cols), 12, 2.0 * len(wings) + 0.6, sharex=True, wspace=0.22)
+    data: dict[str, Any] = {}
     for i, wing in enumerate(wings):
+        for k, st in enumerate(stations):
+            s = curves.get((wing, st))
+            if s is None:
+                continue
+            # Downstroke on phase 0–1, upstroke on 1–2: one wingbeat left to right.
+            x = np.where(s["half"] == "up", 1.0, 0.0) + s["phase"].to_numpy(dtype=float)
+            o = np.argsort(x, kind="stable")
+            d = data[f"{wing}/{st}"] = {"x": _series(x[o])}
+            for j, c in enumerate(cols):
+                m, sd = s[f"{c}_mean"].to_numpy()[o], s[f"{c}_sd"].to_numpy()[o]
+                a = ax[i, j]
+                a.plot(x[o], m, color=F.COLORS[k], lw=0.9, label=st)
+                a.fill_between(x[o], m - sd, m + sd, color=F.COLORS[k], alpha=0.15, lw=0)
+                d[f"{c}_mean"], d[f"{c}_sd"] = _series(m), _series(sd)
+            d["n_halfstrokes"] = s["n_halfstrokes"].to_numpy()[o].tolist()
         for j, c in enumerate(cols):
             a = ax[i, j]
-            for k, st in enumerate([s for s in STATIONS if s in set(pa_["station"])]):
-                s = pa_[(pa_["wing"] == wing) & (pa_["station"] == st)]
-                # Downstroke on phase 0–1, upstroke on 1–2: one wingbeat left to right.
-                x = np.where(s["half"] == "up", 1.0, 0.0) + s["phase"].to_numpy(dtype=float)
-                o = np.argsort(x, kind="stable")
-                m, sd = s[f"{c}_mean"].to_numpy()[o], s[f"{c}_sd"].to_numpy()[o]
-                a.plot(x[o], m, color=F.COLORS[k], lw=0.9, label=st)
-                P.data.setdefault("wingbeats", {}).setdefault(f"{wing}/{st}", {"x": _series(x[o])})[
-                    f"{c}_mean"
-                ] = _series(m)
-                a.fill_between(x[o], m - sd, m + sd, color=F.COLORS[k], alpha=0.15, lw=0)
             if i == 0:
                 a.set_title(f"{c} (mean ± sd)", fontsize=9)
             if j == 0:
                 a.set_ylabel(wing, fontsize=9)
             a.axvline(1.0, color="k", lw=0.5)
-    ax[0, 0].legend(fontsize=7)
+    ax[0, 0].legend(fontsize=7, loc="upper right", ncol=len(stations))
     for j in range(len(cols)):
         ax[-1, j].set_xlabel("phase (0–1 down, 1–2 up)", fontsize=8)
-    n = wb.groupby(["wing", "station"]).size()
-    rows = [[wg, st, int(k)] for (wg, st), k in n.items()]
+    P.data["wingbeats"] = data
+    head, rows = _wingbeat_table(wb)
+    P.data["wingbeat_table"] = {"columns": head, "rows": rows}
     P.section(
         "wingbeats",
         title,
         _img(fig, "per-wingbeat ensembles")
         + _note(
             "Phase-averaged wing angles over complete wingbeats (wingbeats.parquet, "
-            "dfpipe.pipeline.analysis.phase_average)."
+            "dfpipe.pipeline.analysis.phase_average): mean (line) ± SD (band) of the "
+            "half-strokes, each resampled on its own phase."
         )
-        + "<details><summary>wingbeats per wing "
-        "and station</summary>" + _table(["wing", "station", "wingbeats"], rows) + "</details>",
+        + "<h3>wingbeats.parquet per wing and station (mean over its wingbeats)</h3>"
+        + _table(head, rows, "wingbeats"),
     )
+
+
+WINGBEAT_COLUMNS = (
+    ("frequency_hz", "Hz"),
+    ("stroke_amplitude_deg", "stroke amplitude °"),
+    ("downstroke_fraction", "downstroke fraction"),
+    ("pitch_down_deg", "pitch down °"),
+    ("pitch_up_deg", "pitch up °"),
+    ("phase_deg", "phase °"),
+)
+
+
+def _wingbeat_table(wb: pd.DataFrame) -> tuple[list[str], list[list[Any]]]:
+    """Header and rows (wing, station, wingbeats, the means of WINGBEAT_COLUMNS)."""
+    cols = [(c, h) for c, h in WINGBEAT_COLUMNS if c in wb.columns]
+    g = wb.groupby(["wing", "station"], sort=False, observed=True)
+    mean, n = g[[c for c, _ in cols]].mean(), g.size()
+    order = sorted(
+        n.index,
+        key=lambda k: (D.WINGS.index(k[0]) if k[0] in D.WINGS else 9, _station_rank(k[1])),
+    )
+    rows = [
+        [str(w), str(s), int(n[(w, s)])]
+        + [None if not math.isfinite(v) else float(v) for v in mean.loc[(w, s)]]
+        for w, s in order
+    ]
+    return ["wing", "station", "wingbeats", *(h for _, h in cols)], rows
+
+
+def _station_rank(station: Any) -> int:
+    return STATIONS.index(station) if station in STATIONS else len(STATIONS)
 
 
 SECTIONS = (

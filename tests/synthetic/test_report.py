@@ -276,3 +276,85 @@ def test_page_is_the_same_drawn_by_one_or_two_processes(reported, tmp_path, monk
         assert page_data(pages[k]) == page_data(pages[1])
         assert text.replace(str(pages[k].parent), "") == one_text.replace(str(pages[1].parent), "")
         assert shapes == one_shapes
+
+
+@pytest.fixture(scope="module")
+def flapping(tmp_path_factory):
+    """A 600-frame trial (five wingbeats at 35 Hz, 4000 fps; DLT calibration), run with
+    --report: enough wingbeats for ensembles with a spread."""
+    out = tmp_path_factory.mktemp("wb") / "trial"
+    write_trial(make_trial(seed=5, n_frames=600, calibration="dlt"), out)
+    assert main(["run", str(out), "--quiet", "--report"]) == 0
+    return out, out.parent / "trial-truth"
+
+
+def _ensembles(pa: pd.DataFrame) -> dict[str, pd.DataFrame]:
+    """phase_average's table per "wing/station", on the page's axis: downstroke phase 0–1,
+    upstroke 1–2."""
+    pa = pa.assign(x=pa["phase"] + (pa["half"] == "up"))
+    return {f"{w}/{s}": g.sort_values("x") for (w, s), g in pa.groupby(["wing", "station"])}
+
+
+def _floats(values: list) -> np.ndarray:
+    return np.array([np.nan if v is None else v for v in values], dtype=float)
+
+
+@pytest.mark.slow
+def test_wingbeat_ensembles_equal_phase_average_of_the_tables(flapping):
+    from dfpipe.analysis import phase_average
+
+    trial, truth = flapping
+    data = page_data(trial / "dfpipe" / "report.html")
+    wings = pd.read_parquet(trial / "dfpipe" / "wings.parquet")
+    beats = pd.read_parquet(trial / "dfpipe" / "wingbeats.parquet")
+    want = _ensembles(phase_average(wings, beats))
+    got = data["wingbeats"]
+    assert set(got) == set(want) and len(want) == 12  # 4 wings × inner, mid, outer
+    for key, g in want.items():
+        np.testing.assert_allclose(_floats(got[key]["x"]), g["x"], rtol=1e-6, atol=1e-9)
+        assert got[key]["n_halfstrokes"] == g["n_halfstrokes"].tolist()
+        for c in ("stroke_deg", "deviation_deg", "pitch_deg"):
+            for s in ("mean", "sd"):
+                np.testing.assert_allclose(
+                    _floats(got[key][f"{c}_{s}"]), g[f"{c}_{s}"], rtol=1e-6, atol=1e-9
+                )
+    assert min(min(v["n_halfstrokes"]) for v in got.values()) >= 3
+    # Against the generator: the same phase average of its true (rigid-wing) angles, over
+    # the run's wingbeats. Within a half-stroke the run's angles are within ~1° of the truth
+    # (README: largest wingbeat errors 0.65° amplitude, 0.87° pitch), so are their means; at
+    # the reversals the wing rotates at up to ~2400°/s (0.6° a frame), which the smoother
+    # rounds off over a few frames, and a gap at a reversal leaves a half-stroke's end to
+    # its spline: a few degrees at single grid points there, so the whole curve is held to
+    # an RMS of 1°.
+    true = _ensembles(phase_average(pd.read_parquet(truth / "wings.parquet"), beats))
+    for key in ("LF/mid", "RH/mid"):
+        x = true[key]["x"].to_numpy()
+        inside = (x % 1 > 0.1) & (x % 1 < 0.9)
+        for c in ("stroke_deg", "pitch_deg"):
+            err = np.abs(_floats(got[key][f"{c}_mean"]) - true[key][f"{c}_mean"].to_numpy())
+            assert np.isfinite(err).all()
+            assert err[inside].max() < 1.0, (key, c, err[inside].max())
+            assert np.sqrt(np.mean(err**2)) < 1.0, (key, c, err.max())
+
+
+@pytest.mark.slow
+def test_wingbeat_table_equals_the_wingbeats_parquet(flapping):
+    trial, _ = flapping
+    table = page_data(trial / "dfpipe" / "report.html")["wingbeat_table"]
+    beats = pd.read_parquet(trial / "dfpipe" / "wingbeats.parquet")
+    cols = ["frequency_hz", "stroke_amplitude_deg", "downstroke_fraction", "pitch_down_deg",
+            "pitch_up_deg", "phase_deg"]  # fmt: skip
+    assert table["columns"][:3] == ["wing", "station", "wingbeats"]
+    g = beats.groupby(["wing", "station"])
+    mean, n = g[cols].mean(), g.size()
+    assert len(table["rows"]) == len(n) == 12
+    assert [r[0] for r in table["rows"]][::3] == ["LF", "RF", "LH", "RH"]
+    for w, s, count, *values in table["rows"]:
+        assert count == n[(w, s)]
+        np.testing.assert_allclose(values, mean.loc[(w, s)].to_numpy(), rtol=1e-12)
+    # Ground truth: 35 Hz wingbeats.
+    assert np.allclose([r[3] for r in table["rows"]], 35.0, rtol=0.01)
+    # The page's table shows the same rows.
+    html = (trial / "dfpipe" / "report.html").read_text()
+    w, s, count, hz = table["rows"][0][:4]
+    assert f"<td>{w}</td><td>{s}</td><td>{count}</td><td>{hz:.3f}</td>" in html
