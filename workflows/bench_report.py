@@ -3,10 +3,11 @@
     python workflows/bench_report.py [--frames 2000] [--repeats 3] [--keep DIR]
 
 Makes a default small-arena trial (3 cameras, 39 markers, wand calibration), runs the
-pipeline once (not timed), then times writing report.html in a fresh process each repeat
-(so matplotlib's import is counted, as a user's `dfpipe report` pays it), and in-process
-after a warm-up (the page alone). Prints wall and CPU time; CPU time is the steadier
-number on a shared machine.
+pipeline once (not timed), then times `dfpipe report TRIAL` as a fresh process each repeat
+(so the imports are counted, as a user pays them), with the default two processes and with
+--jobs 1, and the page alone in-process after a warm-up (one process). Prints wall time and
+CPU time (of the command and its helper); CPU time is the steadier number on a shared
+machine, and the load average before and after says how shared it was.
 """
 
 from __future__ import annotations
@@ -42,23 +43,35 @@ def main() -> None:
         assert dfpipe(["run", str(trial), "--quiet"]) == 0
         cmd = [sys.executable, "-m", "dfpipe.pipeline.cli", "report", str(trial)]
         env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-        cold = []
-        for _ in range(args.repeats):
-            c0, t0 = _child_cpu(), time.perf_counter()
-            subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env=env)
-            cold.append((time.perf_counter() - t0, _child_cpu() - c0))
-        write_trial_report(trial)  # warm-up: imports, font cache
+        load0 = os.getloadavg()[0]
+        runs = {}
+        for jobs in (2, 1):
+            runs[jobs] = []
+            for _ in range(args.repeats):
+                c0, t0 = _child_cpu(), time.perf_counter()
+                subprocess.run(
+                    [*cmd, "--jobs", str(jobs)], check=True, stdout=subprocess.DEVNULL, env=env
+                )
+                runs[jobs].append((time.perf_counter() - t0, _child_cpu() - c0))
+        write_trial_report(trial, jobs=1)  # warm-up: imports, font cache
         warm = []
         for _ in range(args.repeats):
             c0, t0 = time.process_time(), time.perf_counter()
-            page = write_trial_report(trial)
+            page = write_trial_report(trial, jobs=1)
             warm.append((time.perf_counter() - t0, time.process_time() - c0))
         size = page.stat().st_size / 1e6
     load = os.getloadavg()[0]
-    print(f"report of a {args.frames}-frame trial (39 markers, 3 cameras), load {load:.1f}:")
-    for label, runs in (("dfpipe report (new process)", cold), ("in-process, warm", warm)):
-        wall = ", ".join(f"{w:.2f}" for w, _ in runs)
-        cpu = ", ".join(f"{c:.2f}" for _, c in runs)
+    print(
+        f"report of a {args.frames}-frame trial (39 markers, 3 cameras), "
+        f"load {load0:.1f} → {load:.1f} on {os.cpu_count()} cores:"
+    )
+    for label, r in (
+        ("dfpipe report (new process, 2 jobs)", runs[2]),
+        ("dfpipe report --jobs 1 (new process)", runs[1]),
+        ("in-process, warm, 1 job", warm),
+    ):
+        wall = ", ".join(f"{w:.2f}" for w, _ in r)
+        cpu = ", ".join(f"{c:.2f}" for _, c in r)
         print(f"  {label}: wall {wall} s; CPU {cpu} s")
     print(f"  page {size:.1f} MB; goal ≤ 5 s")
 

@@ -18,7 +18,7 @@ from ..errors import TrialError
 from ..io import write_table
 from .stats import PAIRS, asymmetry, regress
 
-__all__ = ["REGRESSIONS", "SUMMARY", "summarize"]
+__all__ = ["REGRESSIONS", "SUMMARY", "regression_rows", "summarize"]
 
 SUMMARY = "summary.parquet"
 REGRESSIONS = "regressions.parquet"
@@ -32,6 +32,16 @@ def _station(beats: pd.DataFrame) -> str | None:
         if st in have:
             return st
     return None
+
+
+def regression_rows(asym: pd.DataFrame, pair: str) -> pd.DataFrame:
+    """The rows of ``asymmetry(...)`` that the regression of ``pair`` uses: that pair's, at
+    one station per trial (``_station``; the stations are repeated measures of one wing)."""
+    a = asym[asym["pair"] == pair] if len(asym) else asym
+    if len(a):
+        keep = [_station(g) for _, g in a.groupby("trial")]
+        a = a[a["station"].isin(set(keep))]
+    return a
 
 
 def _per_trial(trials: pd.DataFrame, beats: pd.DataFrame) -> pd.DataFrame:
@@ -81,10 +91,7 @@ def summarize(dataset: str | Path) -> tuple[pd.DataFrame, pd.DataFrame]:
     asym = asymmetry(beats) if len(beats) else pd.DataFrame()
     regs = []
     for pair in PAIRS:
-        a = asym[asym["pair"] == pair] if len(asym) else asym
-        if len(a):
-            keep = [_station(g) for _, g in a.groupby("trial")]
-            a = a[a["station"].isin(set(keep))]
+        a = regression_rows(asym, pair)
         fit = (
             regress(a, "pitch_mean_diff_deg", "roll_rate_mean", groups="trial") if len(a) else None
         )

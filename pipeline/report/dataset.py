@@ -171,6 +171,7 @@ def _asymmetry(dataset: Path, P: _Page) -> None:
         return
     try:
         from ..analysis import asymmetry, regress
+        from ..analysis.summary import regression_rows
     except ImportError:
         P.section(
             "asymmetry",
@@ -187,19 +188,30 @@ def _asymmetry(dataset: Path, P: _Page) -> None:
     fig, ax = F.figure(1, len(pairs), 5.2 * len(pairs), 3.8, left=0.8, wspace=0.3)
     rows, data = [], {}
     for a, pair in zip(ax[0], pairs, strict=True):
-        d = asym[asym["pair"] == pair]
+        d = regression_rows(asym, pair)  # one station per trial, as `dfpipe summarize`
         for k, (name, g) in enumerate(d.groupby("trial", sort=True)):
             a.scatter(g[x], g[y], s=10, color=F.COLORS[k % 7], label=str(name), alpha=0.8)
         fit = regress(d, x, y, groups="trial")
+        line = None
         if math.isfinite(fit.slope):
-            xs = np.linspace(np.nanmin(d[x]), np.nanmax(d[x]), 2)
-            a.plot(xs, fit.intercept + fit.slope * xs, color="k", lw=1.2,
+            xs = np.array([np.nanmin(d[x]), np.nanmax(d[x])])
+            line = {"x": xs.tolist(), "y": (fit.intercept + fit.slope * xs).tolist()}
+            a.plot(line["x"], line["y"], color="k", lw=1.2,
                    label=f"OLS slope {fit.slope:.3g}")  # fmt: skip
         a.set(xlabel="pitch left − right (deg, mean of half-strokes)", ylabel="roll rate (rad/s)")
         a.set_title(pair, fontsize=9)
         a.legend(fontsize=7)
         rows.append([pair, fit.n, fit.slope, fit.slope_ci[0], fit.slope_ci[1], fit.r, fit.p])
-        data[pair] = {"x": _series(d[x]), "y": _series(d[y]), "slope": fit.slope}
+        data[pair] = {
+            "trial": [str(v) for v in d["trial"]],
+            "station": [str(v) for v in d["station"]],
+            "x": _series(d[x]),
+            "y": _series(d[y]),
+            "line": line,
+            **{k: _finite(getattr(fit, k)) for k in ("slope", "intercept", "r", "p")},
+            "n": fit.n,
+            "slope_ci": [_finite(v) for v in fit.slope_ci],
+        }
     P.data["asymmetry"] = data
     head = ["pair", "wingbeats", "slope (rad/s per deg)", "95 % CI low", "high", "r", "p"]
     body = "".join("<tr>" + "".join(f"<td>{_fmt(c, 4)}</td>" for c in r) + "</tr>" for r in rows)
@@ -210,11 +222,17 @@ def _asymmetry(dataset: Path, P: _Page) -> None:
         + _note(
             "Per wingbeat of the left wing: its mean pitch minus the right wing's "
             "(dfpipe.pipeline.analysis.asymmetry) against the body's mean roll rate over the "
-            "wingbeat; OLS with a cluster-robust slope error by trial (regress)."
+            "wingbeat, at one station per trial (mid when there); OLS with a cluster-robust "
+            "slope error by trial (regress), the regressions of `dfpipe summarize`."
         )
         + f"<table><thead><tr>{''.join(f'<th>{h}</th>' for h in head)}</tr></thead>"
         f"<tbody>{body}</tbody></table>",
     )
+
+
+def _finite(v: float) -> float | None:
+    """A number for the embedded JSON (NaN → null)."""
+    return float(v) if math.isfinite(v) else None
 
 
 def write_dataset_report(dataset: str | Path) -> Path:

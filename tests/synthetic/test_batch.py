@@ -225,6 +225,15 @@ def test_roll_rate_regression_recovers_the_generator_slope(tmp_path, capsys):
         r = regs.loc[pair]
         assert r["slope_ci_low"] <= slope <= r["slope_ci_high"], r.to_dict()
         assert abs(r["slope"] - slope) < 0.02 and r["r"] > 0.95 and r["n_trials"] == 12
+    # The dataset page's Fig. 5.6 section shows the same fit, and its interval holds 0.2.
+    assert main(["report", str(ds)]) == 0
+    from tests.synthetic.test_report import page_data
+
+    shown = page_data(ds / "report.html")["asymmetry"]
+    for pair in ("fore", "hind"):
+        low, high = shown[pair]["slope_ci"]
+        assert low <= slope <= high, (pair, shown[pair]["slope"], low, high)
+        assert shown[pair]["slope"] == pytest.approx(regs.loc[pair, "slope"], rel=1e-9)
     summary = pd.read_parquet(ds / "summary.parquet")
     assert len(summary) == 12 and (summary["n_wingbeats"] >= 2).all()
     assert np.allclose(summary["frequency_hz_median"], 35.0, rtol=0.01)

@@ -127,3 +127,69 @@ def test_dataset_report_refuses_out(tmp_path, capsys):
     assert main(["report", str(ds)]) == 0
     assert "1 trial(s) failed" in (ds / "report.html").read_text()
     shutil.rmtree(ds)
+
+
+ROLL_PER_DEG = 0.2  # rad/s of roll rate per degree of left − right pitch (the generator's)
+
+
+@pytest.fixture(scope="module")
+def asym_dataset(tmp_path_factory):
+    """Three flights whose roll rate follows their pitch asymmetry (drawn per flight in ± 12°;
+    no turn or bank, so the body's ω_x is that rate plus the pipeline's error), run by
+    `dfpipe batch` into one dataset, and its page. (That the slope's interval holds the
+    generator's slope is checked on twelve flights in test_batch.py.)"""
+    root = tmp_path_factory.mktemp("asym")
+    for k in range(3):
+        synth = make_trial(
+            seed=60 + k, calibration="dlt", n_frames=400, n_anatomy_frames=20,
+            pitch_asymmetry_spread_deg=12.0, roll_rate_per_asymmetry=ROLL_PER_DEG,
+            yaw_turn_deg=0.0, bank_deg=0.0,
+        )  # fmt: skip
+        write_trial(synth, root / "trials" / f"f{k}")
+    ds = root / "ds"
+    assert main(["batch", str(root / "trials"), "--out", str(ds), "--jobs", "2"]) == 0
+    assert main(["report", str(ds)]) == 0
+    return ds, root / "trials"
+
+
+@pytest.mark.slow
+def test_asymmetry_section_equals_regress_on_asymmetry(asym_dataset):
+    """The points, line and numbers of the Fig. 5.6 section are analysis.asymmetry of the
+    dataset's wingbeats and analysis.regress on it (cluster-robust by trial)."""
+    import dfpipe
+    from dfpipe.analysis import asymmetry, regress
+    from tests.synthetic.test_report import page_data
+
+    ds, _ = asym_dataset
+    data = page_data(ds / "report.html")["asymmetry"]
+    asym = asymmetry(dfpipe.load(ds, "wingbeats"))
+    assert set(data) == {"fore", "hind"}
+    html = (ds / "report.html").read_text()
+    for pair, got in data.items():
+        # One station per trial (the stations are repeated measures of one wing): mid.
+        d = asym[(asym["pair"] == pair) & (asym["station"] == "mid")]
+        fit = regress(d, "pitch_mean_diff_deg", "roll_rate_mean", groups="trial")
+        assert got["n"] == fit.n == len(d) >= 3 * 2  # ≥ 2 wingbeats per flight
+        assert len(set(got["trial"])) == 3
+        # Against the generator: 0.2 rad/s per degree (pitch asymmetry within ~0.3° per
+        # flight, so three flights spread over ± 12° pin the slope to a few per cent).
+        assert abs(got["slope"] - ROLL_PER_DEG) < 0.03 and got["r"] > 0.95, got
+        for k in ("slope", "intercept", "r", "p"):
+            assert got[k] == pytest.approx(getattr(fit, k), rel=1e-9), k
+        assert got["slope_ci"] == pytest.approx(list(fit.slope_ci), rel=1e-9)
+        # The points drawn are the asymmetry rows, trial by trial.
+        pts = pd.DataFrame({"trial": got["trial"], "station": got["station"],
+                            "x": got["x"], "y": got["y"]})  # fmt: skip
+        want = d.rename(columns={"pitch_mean_diff_deg": "x", "roll_rate_mean": "y"})
+        key = ["trial", "station", "x"]
+        pts = pts.sort_values(key, ignore_index=True)
+        want = want[["trial", "station", "x", "y"]].sort_values(key, ignore_index=True)
+        assert list(pts["trial"]) == list(want["trial"].astype(str))
+        np.testing.assert_allclose(pts[["x", "y"]], want[["x", "y"]], rtol=1e-6, atol=1e-9)
+        # The line spans the points and is intercept + slope · x.
+        lx, ly = np.array(got["line"]["x"]), np.array(got["line"]["y"])
+        assert lx == pytest.approx([d["pitch_mean_diff_deg"].min(), d["pitch_mean_diff_deg"].max()])
+        np.testing.assert_allclose(ly, fit.intercept + fit.slope * lx, rtol=1e-9, atol=1e-12)
+        # The table row shows the same numbers (4 decimals).
+        row = f"<td>{pair}</td><td>{fit.n}</td><td>{fit.slope:.4f}</td>"
+        assert row + f"<td>{fit.slope_ci[0]:.4f}</td><td>{fit.slope_ci[1]:.4f}</td>" in html
