@@ -160,13 +160,28 @@ def write_overlay(
     first frame). out : a video file (.avi → MJPG, .mp4 → mp4v, .mkv → lossless FFV1) for a
     video, a folder for PNG frames (``<camera>_<frame>.png``) for an image folder.
     """
-    import cv2
-
     from ..config import load_trial
+    from .trial import locked_outputs
 
     cfg = load_trial(trial)
     out_dir = Path(out_dir) if out_dir else cfg.root / "dfpipe"
-    video, out = Path(video), Path(out)
+    # The run's lock for the whole overlay: its tables are one complete set, and a run does
+    # not commit beside an overlay written into its folder.
+    with locked_outputs(out_dir):
+        return _overlay(cfg, out_dir, camera, Path(video), Path(out), frames, video_start)
+
+
+def _overlay(
+    cfg,
+    out_dir: Path,
+    camera: str,
+    video: Path,
+    out: Path,
+    frames: str | None,
+    video_start: int | None,
+) -> tuple[Path, int]:
+    import cv2
+
     first = cfg.first_frame if video_start is None else int(video_start)
     folder = video.is_dir()
     if folder:

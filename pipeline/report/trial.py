@@ -13,7 +13,8 @@ import json
 import math
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -1059,16 +1060,33 @@ def write_trial_report(
     """
     cfg, out_dir = _resolve(trial, out)
     F.require_matplotlib()
-    helper = (
-        _Helper(Path(trial), Path(out) if out else None) if (jobs or _default_jobs()) > 1 else None
-    )
-    try:
-        T = load_tables(out_dir, cfg)
-        page = build_trial_report(T, helper)
-    finally:
-        if helper is not None:
-            helper.stop()
-    path = out_dir / "report.html"
-    with atomic_write(path) as tmp:
-        tmp.write_text(page, encoding="utf-8")
+    with locked_outputs(out_dir):
+        two = (jobs or _default_jobs()) > 1
+        helper = _Helper(Path(trial), Path(out) if out else None) if two else None
+        try:
+            T = load_tables(out_dir, cfg)
+            page = build_trial_report(T, helper)
+        finally:
+            if helper is not None:
+                helper.stop()
+        path = out_dir / "report.html"
+        with atomic_write(path) as tmp:
+            tmp.write_text(page, encoding="utf-8")
     return path
+
+
+@contextmanager
+def locked_outputs(out_dir: Path) -> Iterator[None]:
+    """Hold a run's output folder as a run does (``outdir.FolderLock``; ``FolderBusy`` while
+    a run has it), after finishing the commit of a run killed within it (``outdir.recover``),
+    so what is read is one complete set and nothing is written beside a run's commit.
+
+    A folder that does not exist is not made: TrialError, the trial has not been run.
+    """
+    from ..outdir import FolderLock, recover
+
+    if not out_dir.is_dir():
+        raise TrialError(out_dir, None, "no output folder: run `dfpipe run` on the trial first")
+    with FolderLock(out_dir):
+        recover(out_dir)
+        yield
