@@ -163,7 +163,9 @@ def open_page(page: Path, screenshot: Path | None = None, width: int = 1200) -> 
             {"width": width, "height": 900, "deviceScaleFactor": 1, "mobile": False},
             session=sid,
         )
-        cdp.call("Page.navigate", {"url": Path(page).resolve().as_uri()}, session=sid)
+        nav = cdp.call("Page.navigate", {"url": Path(page).resolve().as_uri()}, session=sid)
+        if nav.get("errorText"):  # the page itself did not load (e.g. no such file)
+            out.errors.append(f"navigation: {nav['errorText']}")
         cdp.wait_event("Page.loadEventFired")
         res = cdp.call(
             "Runtime.evaluate",

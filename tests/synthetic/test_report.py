@@ -95,6 +95,9 @@ def test_browser_check_catches_errors(tmp_path):
     assert "boom" in seen.errors
     assert any("ERR_FILE_NOT_FOUND" in e for e in seen.errors)
     assert seen.images == [("x", 0)]
+    # A page that is not there is an error too (not an empty page that "loaded").
+    gone = open_page(tmp_path / "no-such-page.html")
+    assert any(e.startswith("navigation: net::ERR_FILE_NOT_FOUND") for e in gone.errors), gone
 
 
 @pytest.mark.slow
