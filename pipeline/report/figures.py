@@ -111,6 +111,28 @@ def figure(
     return fig, axes
 
 
+def legend_above(ax, ncol: int) -> None:
+    """The axes' legend in one row just above it, right-aligned, off the data."""
+    ax.legend(
+        fontsize=7,
+        loc="lower right",
+        bbox_to_anchor=(1.0, 1.0),
+        ncol=ncol,
+        frameon=False,
+        borderaxespad=0.1,
+    )
+
+
+def figure_legend(fig, ax, ncol: int) -> None:
+    """The legend of ``ax`` (e.g. the stations, the same in every panel) once, centred at
+    the top of the figure, above the panels' titles (give the figure top=0.6)."""
+    handles, labels = ax.get_legend_handles_labels()
+    fig.legend(
+        handles, labels, loc="upper center", bbox_to_anchor=(0.5, 1.0), ncol=ncol, fontsize=8,
+        frameon=False,
+    )  # fmt: skip
+
+
 def png_base64(fig) -> str:
     """The figure as a base64 PNG (no data: prefix)."""
     buf = io.BytesIO()

@@ -310,7 +310,7 @@ def _sec_reprojection(T: TrialTables, P: _Page) -> None:
     ax[0, 0].set(xlabel="distance digitised ↔ reprojected (px)", ylabel="marker views")
     ax[0, 1].set(xlabel="time (s)", ylabel="median over markers (px)")
     ax[0, 0].legend(fontsize=8)
-    ax[0, 1].legend(fontsize=8)
+    F.legend_above(ax[0, 1], ncol=len(rig.names))
     body = (
         _img(fig, "reprojection error histogram and over time")
         + _note(
@@ -393,7 +393,7 @@ def _sec_markers(T: TrialTables, P: _Page) -> None:
                 return how(pad.reshape(-1, step, a.shape[1]), axis=1)
 
     h = 0.9 + 0.13 * len(names)
-    fig, ax = F.figure(2, 1, 11, 2 * h + 0.6, left=1.05, right=0.9, hspace=0.3)
+    fig, ax = F.figure(2, 1, 11, 2 * h + 0.6, left=1.05, right=1.25, hspace=0.14)
     extent = (t[0], t[-1] if len(t) > 1 else t[0] + 1, len(names) - 0.5, -0.5)
     cmap = _cmap("viridis")
     finite = res[np.isfinite(res)]
@@ -510,7 +510,7 @@ def _sec_rigid(T: TrialTables, P: _Page) -> None:
         a.axhline(0, color="k", lw=0.5)
         a.set_ylabel(f"Δd ({T.unit})", fontsize=8)
         a.set_title(f"{g}: distance − its mean", fontsize=9, loc="left")
-        a.legend(fontsize=7, loc="upper right", ncol=3)
+        F.legend_above(a, ncol=3)
         gm = mad[idx]
         rows.append(
             [g, len(idx), float(np.nanmean(gm)), float(np.nanmin(gm)), float(np.nanmax(gm))]
@@ -647,7 +647,7 @@ def _sec_body(T: TrialTables, P: _Page) -> None:
     for i, c in enumerate(("omega_x", "omega_y", "omega_z")):
         a = ax[i, 0]
         F.shade(a, t, use_q, color="#9467bd", label="table uses quaternion ω")
-        a.plot(t[keep], w[keep, i], color="0.6", lw=3.0, alpha=0.7, label=f"{c} (table)")
+        a.plot(t[keep], w[keep, i], color="0.6", lw=3.0, alpha=0.7, label="body.parquet")
         a.plot(
             t[keep],
             w_e[keep, i],
@@ -660,7 +660,7 @@ def _sec_body(T: TrialTables, P: _Page) -> None:
             t[keep], w_q[keep, i], color=F.COLORS[1], lw=0.8, ls=":", label="quaternion (eq. 4.15)"
         )
         a.set_ylabel(f"{c} (rad/s)", fontsize=8)
-        a.legend(fontsize=7, loc="upper right", ncol=4)
+    F.legend_above(ax[0, 0], ncol=4)
     ax[-1, 0].set_xlabel("time (s)")
     src = b["omega_source"].value_counts().to_dict()
     P.data["omega"] = {
@@ -694,7 +694,7 @@ def _sec_wings(T: TrialTables, P: _Page) -> None:
     wings = [x for x in D.WINGS if any(k[0] == x for k in groups)]
     stations = [s for s in STATIONS if any(k[1] == s for k in groups)]
     cols = ("stroke_deg", "deviation_deg", "pitch_deg")
-    fig, ax = F.figure(len(wings), 3, 12, 2.0 * len(wings) + 0.6, sharex=True, wspace=0.22)
+    fig, ax = F.figure(len(wings), 3, 12, 2.0 * len(wings) + 0.9, top=0.6, sharex=True, wspace=0.22)
     data: dict[str, Any] = {}
     for i, wing in enumerate(wings):
         for j, c in enumerate(cols):
@@ -723,8 +723,7 @@ def _sec_wings(T: TrialTables, P: _Page) -> None:
                 a.set_title(c, fontsize=9)
             if j == 0:
                 a.set_ylabel(wing, fontsize=9)
-            if i == 0 and j == 0:
-                a.legend(fontsize=7, ncol=len(stations))
+    F.figure_legend(fig, ax[0, 0], ncol=len(stations))
     for j in range(3):
         ax[-1, j].set_xlabel("time (s)", fontsize=8)
     P.data["wings"] = data
@@ -766,7 +765,7 @@ def _sec_planes(T: TrialTables, P: _Page) -> None:
         )
     # Side view of the body frame: each pair's stroke plane as a line through the mean hinge.
     if h is not None and len(sp):
-        fig, ax = F.figure(1, 1, 5.5, 3.6)
+        fig, ax = F.figure(1, 1, 7.0, 3.6, right=1.6)
         a = ax[0, 0]
         for k, r in enumerate(sp.itertuples()):
             ws = ("LF", "RF") if r.pair == "fore" else ("LH", "RH")
@@ -789,7 +788,7 @@ def _sec_planes(T: TrialTables, P: _Page) -> None:
         a.axvline(0, color="k", lw=0.5)
         a.set_aspect("equal")
         a.set(xlabel=f"body x ({T.unit}, forward)", ylabel=f"body z ({T.unit}, up)")
-        a.legend(fontsize=7)
+        a.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0)
         body = _img(fig, "stroke planes, side view") + body
     P.section(
         "planes",
@@ -834,7 +833,9 @@ def _sec_wingbeats(T: TrialTables, P: _Page) -> None:
     wings = [x for x in D.WINGS if x in set(pa_["wing"])]
     stations = [s for s in STATIONS if s in set(pa_["station"])]
     curves = {(str(k[0]), str(k[1])): g for k, g in pa_.groupby(["wing", "station"], sort=False)}
-    fig, ax = F.figure(len(wings), len(cols), 12, 2.0 * len(wings) + 0.6, sharex=True, wspace=0.22)
+    fig, ax = F.figure(
+        len(wings), len(cols), 12, 2.0 * len(wings) + 0.9, top=0.6, sharex=True, wspace=0.22
+    )
     data: dict[str, Any] = {}
     for i, wing in enumerate(wings):
         for k, st in enumerate(stations):
@@ -859,7 +860,7 @@ def _sec_wingbeats(T: TrialTables, P: _Page) -> None:
             if j == 0:
                 a.set_ylabel(wing, fontsize=9)
             a.axvline(1.0, color="k", lw=0.5)
-    ax[0, 0].legend(fontsize=7, loc="upper right", ncol=len(stations))
+    F.figure_legend(fig, ax[0, 0], ncol=len(stations))
     for j in range(len(cols)):
         ax[-1, j].set_xlabel("phase (0–1 down, 1–2 up)", fontsize=8)
     P.data["wingbeats"] = data
