@@ -201,7 +201,9 @@ def _asymmetry(dataset: Path, P: _Page) -> None:
         a.set(xlabel="pitch left − right (deg, mean of half-strokes)", ylabel="roll rate (rad/s)")
         a.set_title(pair, fontsize=9)
         a.legend(fontsize=7)
-        rows.append([pair, fit.n, fit.slope, fit.slope_ci[0], fit.slope_ci[1], fit.r, fit.p])
+        rows.append(
+            [pair, fit.n, fit.slope, fit.slope_ci[0], fit.slope_ci[1], fit.r, _p_value(fit.p)]
+        )
         data[pair] = {
             "trial": [str(v) for v in d["trial"]],
             "station": [str(v) for v in d["station"]],
@@ -228,6 +230,13 @@ def _asymmetry(dataset: Path, P: _Page) -> None:
         + f"<table><thead><tr>{''.join(f'<th>{h}</th>' for h in head)}</tr></thead>"
         f"<tbody>{body}</tbody></table>",
     )
+
+
+def _p_value(p: float) -> str:
+    """A p-value as text: 4 decimals, or 2 significant digits below 0.001 (not 0.0000)."""
+    if not math.isfinite(p):
+        return "—"
+    return f"{p:.4f}" if p >= 1e-3 else f"{p:.1e}"
 
 
 def _finite(v: float) -> float | None:
