@@ -15,7 +15,6 @@ Shapes: C cameras, N points. Lengths in the trial's unit, pixels in px.
 from __future__ import annotations
 
 import numpy as np
-import scipy.linalg
 
 __all__ = [
     "camera_center",
@@ -150,6 +149,8 @@ def decompose(L: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     -------
     K : (3, 3), R : (3, 3) lab → camera, t : (3,) so that camera coordinates are R X + t.
     """
+    import scipy.linalg  # here: projecting and triangulating (e.g. dfpipe report) need no scipy
+
     P = projection_from_dlt(L)
     K, R = scipy.linalg.rq(P[:, :3])
     # RQ is unique up to the signs of K's diagonal; make them positive.

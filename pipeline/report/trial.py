@@ -1007,8 +1007,9 @@ def _resolve(trial: str | Path, out: str | Path | None) -> tuple[Any, Path]:
 
 # A second process draws these when a second core is there: about half the page's drawing
 # time, and the only sections that need scipy.interpolate (phase_average) and
-# scipy.spatial (the flight path's axes), which the page's own process then never imports.
-HELPER_SECTIONS = ("_sec_flight", "_sec_wings", "_sec_planes", "_sec_wingbeats")
+# scipy.spatial (the flight path's axes, ω from quaternions), which the page's own process
+# then never imports.
+HELPER_SECTIONS = ("_sec_flight", "_sec_body", "_sec_planes", "_sec_wingbeats")
 
 
 class _Helper:
