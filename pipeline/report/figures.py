@@ -157,6 +157,34 @@ def lines(
         ax.plot(t, y, label=label, **st)
 
 
+def bands(ax, items: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, str]]) -> None:
+    """Filled bands from lo to hi over x, one colour each, as one PolyCollection.
+
+    items : [(x (N,), lo (N,), hi (N,), colour)]; a band breaks where x, lo or hi is NaN.
+    (One fill_between per band made a third of a twelve-panel figure's time.)
+    """
+    from matplotlib.collections import PolyCollection
+
+    verts, colors = [], []
+    for x, lo, hi, color in items:
+        ok = np.isfinite(x) & np.isfinite(lo) & np.isfinite(hi)
+        d = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
+        for a, b in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True):
+            if b - a >= 2:
+                xs = np.concatenate([x[a:b], x[a:b][::-1]])
+                verts.append(np.column_stack([xs, np.concatenate([hi[a:b], lo[a:b][::-1]])]))
+                colors.append(color)
+    if verts:
+        ax.add_collection(PolyCollection(verts, facecolors=colors, alpha=0.15, linewidths=0))
+
+
+def vline(ax, x: float) -> None:
+    """A thin black vertical line at x over the axes' height (axvline, without its rescale
+    of every line already there)."""
+    ax.plot([x, x], [0, 1], transform=ax.get_xaxis_transform(), color="k", lw=0.5,
+            scalex=False, scaley=False)  # fmt: skip
+
+
 def shade(ax, t: np.ndarray, mask: np.ndarray, *, color: str, label: str) -> None:
     """Shade the spans of t where mask is True (e.g. mirrored Euler branch)."""
     if not np.any(mask):

@@ -837,6 +837,7 @@ def _sec_wingbeats(T: TrialTables, P: _Page) -> None:
         len(wings), len(cols), 12, 2.0 * len(wings) + 0.9, top=0.6, sharex=True, wspace=0.22
     )
     data: dict[str, Any] = {}
+    bands: dict[tuple[int, int], list] = {}
     for i, wing in enumerate(wings):
         for k, st in enumerate(stations):
             s = curves.get((wing, st))
@@ -850,7 +851,7 @@ def _sec_wingbeats(T: TrialTables, P: _Page) -> None:
                 m, sd = s[f"{c}_mean"].to_numpy()[o], s[f"{c}_sd"].to_numpy()[o]
                 a = ax[i, j]
                 a.plot(x[o], m, color=F.COLORS[k], lw=0.9, label=st)
-                a.fill_between(x[o], m - sd, m + sd, color=F.COLORS[k], alpha=0.15, lw=0)
+                bands.setdefault((i, j), []).append((x[o], m - sd, m + sd, F.COLORS[k]))
                 d[f"{c}_mean"], d[f"{c}_sd"] = _series(m), _series(sd)
             d["n_halfstrokes"] = s["n_halfstrokes"].to_numpy()[o].tolist()
         for j, c in enumerate(cols):
@@ -859,7 +860,8 @@ def _sec_wingbeats(T: TrialTables, P: _Page) -> None:
                 a.set_title(f"{c} (mean ± sd)", fontsize=9)
             if j == 0:
                 a.set_ylabel(wing, fontsize=9)
-            a.axvline(1.0, color="k", lw=0.5)
+            F.bands(a, bands.get((i, j), []))
+            F.vline(a, 1.0)  # the reversal
     F.figure_legend(fig, ax[0, 0], ncol=len(stations))
     for j in range(len(cols)):
         ax[-1, j].set_xlabel("phase (0–1 down, 1–2 up)", fontsize=8)

@@ -91,3 +91,25 @@ def test_warnings_grouped_by_wording():
         "wings: <wing> <station>: NaN in # of # frame(s) (marker(s) or body pose missing)"
     )
     assert sum(len(m) for _, m in groups) == len(warns)
+
+
+def test_bands_break_at_nan_and_follow_their_bounds():
+    pytest.importorskip("matplotlib")
+    from dfpipe.pipeline.report import figures as F
+
+    _fig, ax = F.figure(1, 1, 4, 3)
+    x = np.linspace(0, 2, 9)
+    lo, hi = np.sin(x) - 0.5, np.sin(x) + 0.5
+    hi[4] = np.nan  # breaks the first band in two; a 1-sample piece draws nothing
+    lo2 = lo.copy()
+    lo2[1] = np.nan
+    F.bands(ax[0, 0], [(x, lo, hi, "#1f77b4"), (x, lo2, hi + 1, "#d62728")])
+    (pc,) = ax[0, 0].collections
+    paths = [p.vertices for p in pc.get_paths()]
+    assert len(paths) == 4  # [0:4], [5:9]; then [2:4], [5:9] ([0:1] is too short to fill)
+    first = paths[0][:8]  # PolyCollection closes each polygon with its first vertex
+    np.testing.assert_allclose(first[:4], np.column_stack([x[:4], hi[:4]]))
+    np.testing.assert_allclose(first[4:], np.column_stack([x[:4][::-1], lo[:4][::-1]]))
+    assert len(pc.get_facecolors()) == 4
+    # The band is in the axes' data limits (nothing clipped off).
+    assert ax[0, 0].dataLim.y1 >= np.nanmax(hi + 1) and ax[0, 0].dataLim.y0 <= np.nanmin(lo)
