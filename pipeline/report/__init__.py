@@ -5,7 +5,34 @@ Needs the optional extra ``dfpipe[report]`` (matplotlib), imported only when a p
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from .figures import INSTALL_HINT, MissingMatplotlib
-from .trial import write_trial_report
 
 __all__ = ["INSTALL_HINT", "MissingMatplotlib", "write_trial_report"]
+
+
+def write_trial_report(
+    trial: str | Path, out: str | Path | None = None, *, jobs: int | None = None
+) -> Path:
+    """Write ``report.html`` into the trial's output folder and return its path.
+
+    trial : the trial folder (with trial.toml), or an output folder itself (holding
+    manifest.json; the reprojection and wand figures then need trial.toml and are skipped).
+    out : the trial's output folder when not TRIAL/dfpipe.
+    jobs : processes drawing the figures, 1 or 2 (default: 2 when this process may use two
+    cores). The page is the same either way.
+
+    With two, the helper process starts before this one imports pandas and the page's
+    code, so both processes' imports overlap (``report.helper``).
+    """
+    from . import helper
+
+    h = helper.start(trial, out, jobs)
+    try:
+        from .trial import write_trial_report as write
+    except BaseException:
+        if h is not None:
+            h.stop()
+        raise
+    return write(trial, out, jobs=jobs, helper=h if h is not None else False)

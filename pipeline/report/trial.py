@@ -11,8 +11,6 @@ from __future__ import annotations
 import html
 import json
 import math
-import os
-import sys
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -27,6 +25,7 @@ from ..errors import TrialError
 from ..io import atomic_write, read_metadata, read_table
 from . import data as D
 from . import figures as F
+from . import helper as H
 
 __all__ = ["TrialTables", "build_trial_report", "load_tables", "write_trial_report"]
 
@@ -970,15 +969,15 @@ def _draw(T: TrialTables, names: Sequence[str]) -> list[dict[str, Any]]:
     return parts
 
 
-def build_trial_report(T: TrialTables, helper: _Helper | None = None) -> str:
+def build_trial_report(T: TrialTables, helper: H.Helper | None = None) -> str:
     """The page of one trial as an HTML string.
 
-    helper : a process already drawing ``HELPER_SECTIONS`` of the same tables (see
-    ``_Helper``); this process draws the rest, and the helper's sections too if it failed.
+    helper : a process drawing ``helper.HELPER_SECTIONS`` of the same tables (``go`` given);
+    this process draws the rest, and the helper's sections too if it failed.
     """
     F.require_matplotlib()
     names = [sec.__name__ for sec in SECTIONS]
-    mine = [n for n in names if helper is None or n not in HELPER_SECTIONS]
+    mine = [n for n in names if helper is None or n not in H.HELPER_SECTIONS]
     parts = {p["name"]: p for p in _draw(T, mine)}
     if helper is not None:
         theirs = [n for n in names if n not in parts]
@@ -1007,52 +1006,12 @@ def _resolve(trial: str | Path, out: str | Path | None) -> tuple[Any, Path]:
     raise TrialError(trial, None, "neither a trial folder (trial.toml) nor a dfpipe output folder")
 
 
-# A second process draws these when a second core is there: about half the page's drawing
-# time, and the only sections that need scipy.interpolate (phase_average) and
-# scipy.spatial (the flight path's axes, ω from quaternions), which the page's own process
-# then never imports.
-HELPER_SECTIONS = ("_sec_flight", "_sec_body", "_sec_planes", "_sec_wingbeats")
-
-
-class _Helper:
-    """``python -m dfpipe.pipeline.report.helper``: draws HELPER_SECTIONS of one trial's
-    tables in a new process, started before this one reads them, so its imports and
-    drawing overlap with ours; its sections come back as JSON on its stdout."""
-
-    def __init__(self, trial: Path, out: Path | None) -> None:
-        import subprocess
-
-        cmd = [sys.executable, "-m", "dfpipe.pipeline.report.helper", str(trial)]
-        cmd += [str(out) if out else "", ",".join(HELPER_SECTIONS)]
-        self.proc = subprocess.Popen(
-            cmd, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL
-        )
-
-    def result(self) -> list[dict[str, Any]] | None:
-        """Its sections, or None when it failed (this process then draws them)."""
-        out, _ = self.proc.communicate()
-        if self.proc.returncode != 0:
-            return None
-        try:
-            return json.loads(out)
-        except ValueError:
-            return None
-
-    def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait()
-
-
-def _default_jobs() -> int:
-    try:
-        return min(2, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return min(2, os.cpu_count() or 1)
-
-
 def write_trial_report(
-    trial: str | Path, out: str | Path | None = None, *, jobs: int | None = None
+    trial: str | Path,
+    out: str | Path | None = None,
+    *,
+    jobs: int | None = None,
+    helper: H.Helper | bool | None = True,
 ) -> Path:
     """Write ``report.html`` into the trial's output folder and return its path.
 
@@ -1061,21 +1020,26 @@ def write_trial_report(
     out : the trial's output folder when not TRIAL/dfpipe.
     jobs : processes drawing the figures, 1 or 2 (default: 2 when this process may use two
     cores). The page is the same either way.
+    helper : a helper process already started for these arguments (``helper.start``;
+    ``dfpipe.pipeline.report.write_trial_report`` starts it before importing this module),
+    False for none, True to start one here as ``jobs`` says.
     """
-    cfg, out_dir = _resolve(trial, out)
-    F.require_matplotlib()
-    with locked_outputs(out_dir):
-        two = (jobs or _default_jobs()) > 1
-        helper = _Helper(Path(trial), Path(out) if out else None) if two else None
-        try:
-            T = load_tables(out_dir, cfg)
-            page = build_trial_report(T, helper)
-        finally:
+    if helper is True:
+        helper = H.start(trial, out, jobs)
+    helper = helper or None
+    try:
+        cfg, out_dir = _resolve(trial, out)
+        F.require_matplotlib()
+        with locked_outputs(out_dir):
             if helper is not None:
-                helper.stop()
-        path = out_dir / "report.html"
-        with atomic_write(path) as tmp:
-            tmp.write_text(page, encoding="utf-8")
+                helper.go()  # it reads the tables only now, under our lock
+            page = build_trial_report(load_tables(out_dir, cfg), helper)
+            path = out_dir / "report.html"
+            with atomic_write(path) as tmp:
+                tmp.write_text(page, encoding="utf-8")
+    finally:
+        if helper is not None:
+            helper.stop()
     return path
 
 

@@ -247,6 +247,7 @@ def _page_parts(page: Path) -> tuple[str, list[tuple[int, int]]]:
 
 @pytest.mark.slow
 def test_page_is_the_same_drawn_by_one_or_two_processes(reported, tmp_path, monkeypatch):
+    from dfpipe.pipeline.report import helper as report_helper
     from dfpipe.pipeline.report import trial as report_trial
     from dfpipe.pipeline.report import write_trial_report
 
@@ -263,11 +264,11 @@ def test_page_is_the_same_drawn_by_one_or_two_processes(reported, tmp_path, monk
         drawn_here.clear()
         pages[jobs] = write_trial_report(trial, out, jobs=jobs)
     # With two processes this one drew only the sections the helper does not draw.
-    assert drawn_here and not set(drawn_here) & set(report_trial.HELPER_SECTIONS)
+    assert drawn_here and not set(drawn_here) & set(report_helper.HELPER_SECTIONS)
     # A helper that fails (here: asked for a section it does not have) leaves its sections
     # to the page's own process: the same page.
     monkeypatch.setattr(
-        report_trial, "HELPER_SECTIONS", (*report_trial.HELPER_SECTIONS, "_sec_missing")
+        report_helper, "HELPER_SECTIONS", (*report_helper.HELPER_SECTIONS, "_sec_missing")
     )
     out = tmp_path / "failed-helper"
     shutil.copytree(trial / "dfpipe", out)

@@ -104,3 +104,22 @@ def test_report_of_a_missing_output_folder_makes_none(ran, tmp_path, capsys):
     assert main(["report", str(trial)]) == 2
     assert "run `dfpipe run` on the trial first" in capsys.readouterr().err
     assert not (trial / "dfpipe").exists()
+
+
+def test_the_helper_reads_nothing_until_told_to(trial):
+    """The page's helper process waits for "go", which the page's process sends once it
+    holds the lock; without it (the lock was busy, or the page's process went away) it
+    exits 1 having written nothing."""
+    from dfpipe.pipeline.report.helper import Helper
+
+    h = Helper(trial, None)
+    h.proc.stdin.close()
+    assert h.proc.wait(timeout=120) == 1
+    assert h.proc.stdout.read() == b""
+    h.stop()
+    h = Helper(trial, None)
+    h.go()
+    parts = h.result()
+    assert [p["name"] for p in parts] == ["_sec_flight", "_sec_body", "_sec_planes",
+                                          "_sec_wingbeats"]  # fmt: skip
+    h.stop()
