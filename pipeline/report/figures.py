@@ -12,6 +12,7 @@ import gc
 import io
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
+from functools import cache
 
 import numpy as np
 
@@ -99,16 +100,42 @@ def figure(
         hspace=hspace,
         wspace=wspace,
     )
-    axes = fig.subplots(nrows, ncols, squeeze=False, gridspec_kw=grid, **kw)
-    from matplotlib.ticker import MaxNLocator
+    import matplotlib
 
+    # A fixed title height (just above the axes, as no tick labels are at the top): with
+    # the automatic one every axes measured its x axis, making ticks for it, at each draw.
+    with matplotlib.rc_context({"axes.titley": 1.0}):
+        axes = fig.subplots(nrows, ncols, squeeze=False, gridspec_kw=grid, **kw)
     for ax in axes.flat:
         ax.grid(True, lw=0.4, alpha=0.5)
         ax.tick_params(labelsize=8)
-        # Few ticks: drawing tick objects is most of the time of a many-panel figure.
-        ax.xaxis.set_major_locator(MaxNLocator(5))
-        ax.yaxis.set_major_locator(MaxNLocator(3))
+        # Few ticks: making tick objects is most of the time of a many-panel figure.
+        ax.xaxis.set_major_locator(_in_view_locator(5))
+        ax.yaxis.set_major_locator(_in_view_locator(3))
     return fig, axes
+
+
+@cache
+def _in_view_class() -> type:
+    from matplotlib.ticker import MaxNLocator
+
+    class InView(MaxNLocator):
+        """MaxNLocator without the ticks beyond the view limits it adds."""
+
+        def __call__(self):
+            locs = np.asarray(super().__call__())
+            lo, hi = sorted(self.axis.get_view_interval())
+            eps = 1e-9 * (hi - lo)
+            return locs[(locs >= lo - eps) & (locs <= hi + eps)]
+
+    return InView
+
+
+def _in_view_locator(nbins: int):
+    """matplotlib's MaxNLocator(nbins) without the ticks beyond the view limits it adds
+    (about a third of them): they are never drawn, but matplotlib makes a tick object, five
+    artists, for each."""
+    return _in_view_class()(nbins)
 
 
 def legend_above(ax, ncol: int) -> None:

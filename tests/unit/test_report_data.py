@@ -113,3 +113,25 @@ def test_bands_break_at_nan_and_follow_their_bounds():
     assert len(pc.get_facecolors()) == 4
     # The band is in the axes' data limits (nothing clipped off).
     assert ax[0, 0].dataLim.y1 >= np.nanmax(hi + 1) and ax[0, 0].dataLim.y0 <= np.nanmin(lo)
+
+
+def test_figure_ticks_stay_in_view():
+    pytest.importorskip("matplotlib")
+    from matplotlib.ticker import MaxNLocator
+
+    from dfpipe.pipeline.report import figures as F
+
+    _fig, ax = F.figure(2, 1, 6, 4, sharex=True)
+    for a, (lo, hi) in zip(ax[:, 0], [(0.013, 0.117), (-31.5, 42.2)], strict=True):
+        a.set_xlim(0.013, 0.117)
+        a.set_ylim(lo, hi)
+    for axis, (lo, hi), n in (
+        (ax[0, 0].xaxis, (0.013, 0.117), 5),
+        (ax[1, 0].yaxis, (-31.5, 42.2), 3),
+    ):
+        locs = axis.get_majorticklocs()
+        assert len(locs) >= 2 and np.all((locs >= lo) & (locs <= hi)), locs
+        # The ticks MaxNLocator gives inside the view, none of the ones beyond it.
+        plain = np.asarray(MaxNLocator(n).tick_values(lo, hi))
+        np.testing.assert_allclose(locs, plain[(plain >= lo) & (plain <= hi)])
+        assert len(plain) > len(locs)
