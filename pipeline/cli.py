@@ -328,7 +328,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--jobs",
         type=int,
         choices=(1, 2),
-        help="processes drawing a trial's figures (default: 2 when two cores are there)",
+        help="processes drawing a trial's figures (default: 2 when a second core is idle)",
     )
     q.set_defaults(func=_cmd_report)
 

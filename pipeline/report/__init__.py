@@ -20,8 +20,8 @@ def write_trial_report(
     trial : the trial folder (with trial.toml), or an output folder itself (holding
     manifest.json; the reprojection and wand figures then need trial.toml and are skipped).
     out : the trial's output folder when not TRIAL/dfpipe.
-    jobs : processes drawing the figures, 1 or 2 (default: 2 when this process may use two
-    cores). The page is the same either way.
+    jobs : processes drawing the figures, 1 or 2 (default ``helper.default_jobs()``: 2 when
+    a second core is idle). The page is the same either way.
 
     With two, the helper process starts before this one imports pandas and the page's
     code, so both processes' imports overlap (``report.helper``).

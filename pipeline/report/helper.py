@@ -24,7 +24,7 @@ __all__ = ["HELPER_SECTIONS", "Helper", "default_jobs", "start"]
 # About half the page's drawing time, and the only sections that need scipy.interpolate
 # (phase_average) and scipy.spatial (the flight path's axes, ω from quaternions), which the
 # page's own process then never imports.
-HELPER_SECTIONS = ("_sec_flight", "_sec_body", "_sec_planes", "_sec_wingbeats")
+HELPER_SECTIONS = ("_sec_flight", "_sec_body", "_sec_wingbeats")
 
 
 class Helper:
@@ -68,11 +68,21 @@ class Helper:
 
 
 def default_jobs() -> int:
-    """2 when this process may run on two cores or more, else 1."""
+    """2 when this process may run on two cores or more and one of them is idle (the load
+    average of the last minute is at most cores − 1), else 1.
+
+    On a busy machine a helper only adds its imports (about 1.5 s of CPU) to the work: the
+    two processes then took 8–9 s where one took 5.3 s (2,000 frames, 2 cores, load 2.6).
+    """
     try:
-        return min(2, len(os.sched_getaffinity(0)))
+        cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
-        return min(2, os.cpu_count() or 1)
+        cores = os.cpu_count() or 1
+    try:
+        load = os.getloadavg()[0]
+    except OSError:  # not available here
+        load = 0.0
+    return 2 if cores >= 2 and load <= cores - 1 else 1
 
 
 def start(trial: str | Path, out: str | Path | None, jobs: int | None) -> Helper | None:

@@ -1018,8 +1018,8 @@ def write_trial_report(
     trial : the trial folder (with trial.toml), or an output folder itself (holding
     manifest.json; the reprojection and wand figures then need trial.toml and are skipped).
     out : the trial's output folder when not TRIAL/dfpipe.
-    jobs : processes drawing the figures, 1 or 2 (default: 2 when this process may use two
-    cores). The page is the same either way.
+    jobs : processes drawing the figures, 1 or 2 (default ``helper.default_jobs()``: 2 when
+    a second core is idle). The page is the same either way.
     helper : a helper process already started for these arguments (``helper.start``;
     ``dfpipe.pipeline.report.write_trial_report`` starts it before importing this module),
     False for none, True to start one here as ``jobs`` says.

@@ -135,3 +135,18 @@ def test_figure_ticks_stay_in_view():
         plain = np.asarray(MaxNLocator(n).tick_values(lo, hi))
         np.testing.assert_allclose(locs, plain[(plain >= lo) & (plain <= hi)])
         assert len(plain) > len(locs)
+
+
+def test_two_report_processes_only_with_an_idle_core(monkeypatch):
+    import os
+
+    from dfpipe.pipeline.report import helper
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    for load, jobs in ((0.2, 2), (1.0, 2), (1.6, 1), (3.0, 1)):
+        monkeypatch.setattr(os, "getloadavg", lambda load=load: (load, load, load))
+        assert helper.default_jobs() == jobs, load
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    assert helper.default_jobs() == 1
+    assert helper.start("unused", None, jobs=1) is None
