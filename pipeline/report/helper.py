@@ -25,6 +25,7 @@ __all__ = ["HELPER_SECTIONS", "Helper", "default_jobs", "start"]
 # (phase_average) and scipy.spatial (the flight path's axes, ω from quaternions), which the
 # page's own process then never imports.
 HELPER_SECTIONS = ("_sec_flight", "_sec_body", "_sec_wingbeats")
+TIMEOUT_S = 600.0  # a helper that has not answered by then is taken for stuck
 
 
 class Helper:
@@ -48,8 +49,9 @@ class Helper:
     def result(self) -> list[dict[str, Any]] | None:
         """Its sections, or None when it failed (the caller then draws them)."""
         try:
-            out, _ = self.proc.communicate()
-        except OSError:
+            out, _ = self.proc.communicate(timeout=TIMEOUT_S)
+        except (OSError, subprocess.TimeoutExpired):  # stuck: the caller draws them
+            self.stop()
             return None
         if self.proc.returncode != 0:
             return None

@@ -120,6 +120,22 @@ def test_the_helper_reads_nothing_until_told_to(trial):
     h = Helper(trial, None)
     h.go()
     parts = h.result()
-    assert [p["name"] for p in parts] == ["_sec_flight", "_sec_body", "_sec_planes",
+    assert [p["name"] for p in parts] == ["_sec_flight", "_sec_body",
                                           "_sec_wingbeats"]  # fmt: skip
     h.stop()
+
+
+def test_a_stuck_helper_is_given_up(trial, monkeypatch):
+    """A helper that never answers (here: never told to go) is stopped after TIMEOUT_S and
+    its sections drawn by the page's process."""
+    from dfpipe.pipeline.report import helper, write_trial_report
+    from tests.synthetic.test_report import page_data
+
+    monkeypatch.setattr(helper, "TIMEOUT_S", 3.0)
+    monkeypatch.setattr(helper.Helper, "go", lambda self: None)
+    answers = []
+    result = helper.Helper.result
+    monkeypatch.setattr(helper.Helper, "result", lambda self: answers.append(result(self)))
+    page = write_trial_report(trial, jobs=2)
+    assert answers == [None]  # given up, so drawn here
+    assert {"flight", "body", "omega"} <= set(page_data(page))
