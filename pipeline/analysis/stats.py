@@ -58,12 +58,19 @@ def phase_average(
         t0 = beats["t_start_s"].to_numpy(dtype=float)
         period = beats["period_s"].to_numpy(dtype=float)
         t1 = t0 + beats["downstroke_fraction"].to_numpy(dtype=float) * period
+        uniform = t.size > 1 and np.allclose(np.diff(t), dt, rtol=1e-9, atol=0.0)
         for half, (a, e) in (("down", (t0, t1)), ("up", (t1, t0 + period))):
             lo, hi = np.searchsorted(t, a, "left"), np.searchsorted(t, e, "right")
-            for i, j, ta, te in zip(lo, hi, a, e, strict=True):  # one spline per half-stroke
+            tqs = a[:, None] + grid * (e - a)[:, None]  # (half-strokes, n) query times
+            done = _gap_free_fits(t, y, lo, hi, tqs, dt) if uniform else {}
+            for h, (i, j) in enumerate(zip(lo, hi, strict=True)):  # one spline each
+                if h in done:
+                    if np.isfinite(done[h]).any():
+                        curves.setdefault((key[1], key[2], half), []).append(done[h])
+                    continue
                 seg, ys = t[i:j], y[i:j]
                 out = np.full((n, len(cols)), np.nan)
-                tq = ta + grid * (te - ta)
+                tq = tqs[h]
                 fin = np.isfinite(ys)
                 # Columns with the same finite samples (usually all: a wing's angles come
                 # from one pose) share one spline fit over their stacked values.
@@ -79,25 +86,67 @@ def phase_average(
                         out[:, cs] = v
                 if np.isfinite(out).any():
                     curves.setdefault((key[1], key[2], half), []).append(out)
-    rows = []
-    for (wing, station, half), cs in sorted(curves.items()):
-        arr = np.stack(cs)  # (H, n, C)
+    keys = sorted(curves)
+    if not keys:
+        empty = {"wing": [], "station": [], "half": [], "phase": []}
+        empty |= {f"{c}_{s}": [] for c in cols for s in ("mean", "sd")}
+        return pd.DataFrame({**empty, "n_halfstrokes": []})
+    stats = []
+    for k in keys:
+        arr = np.stack(curves[k])  # (H, n, C)
         cnt = np.isfinite(arr).sum(axis=0)
         total = np.where(np.isfinite(arr), arr, 0.0).sum(axis=0)
         mean = np.where(cnt > 0, total / np.maximum(cnt, 1), np.nan)
         dev = np.where(np.isfinite(arr), arr - mean, 0.0)
         sd = np.where(cnt > 1, np.sqrt((dev**2).sum(axis=0) / np.maximum(cnt - 1, 1)), np.nan)
-        df = pd.DataFrame({"wing": wing, "station": station, "half": half, "phase": grid})
-        for c, name in enumerate(cols):
-            df[f"{name}_mean"] = mean[:, c]
-            df[f"{name}_sd"] = sd[:, c]
-        df["n_halfstrokes"] = len(cs)
-        rows.append(df)
-    if not rows:
-        empty = {"wing": [], "station": [], "half": [], "phase": []}
-        empty |= {f"{c}_{s}": [] for c in cols for s in ("mean", "sd")}
-        return pd.DataFrame({**empty, "n_halfstrokes": []})
-    return pd.concat(rows, ignore_index=True)
+        stats.append((mean, sd))
+    # One frame built from whole columns (a frame per wing × station × half, filled column
+    # by column, took a third of the function's time).
+    out: dict[str, np.ndarray] = {
+        name: np.repeat([k[i] for k in keys], n)
+        for i, name in enumerate(("wing", "station", "half"))
+    }
+    out["phase"] = np.tile(grid, len(keys))
+    for c, name in enumerate(cols):
+        out[f"{name}_mean"] = np.concatenate([m[:, c] for m, _ in stats])
+        out[f"{name}_sd"] = np.concatenate([sd[:, c] for _, sd in stats])
+    out["n_halfstrokes"] = np.repeat([len(curves[k]) for k in keys], n)
+    return pd.DataFrame(out)
+
+
+_CHUNK = 16  # half-strokes per stacked fit (its evaluation grows with the square)
+
+
+def _gap_free_fits(
+    t: np.ndarray, y: np.ndarray, lo: np.ndarray, hi: np.ndarray, tqs: np.ndarray, dt: float
+) -> dict[int, np.ndarray]:
+    """The half-strokes of a uniformly sampled series (t (F,), y (F, C)) with no NaN, fitted
+    as in ``phase_average`` but many per CubicSpline call → {half-stroke: (n, C)}.
+
+    On equally spaced samples a cubic spline (not-a-knot ends) is the same in the sample
+    index k = (t − t_i) / dt as in time, so half-strokes with the same number of samples
+    share one fit over their stacked columns, each evaluated at its own query times tqs[h]
+    (the stacked fit is evaluated at all of them; each takes its own block).
+    """
+    C, n = y.shape[1], tqs.shape[1]
+    by_len: dict[int, list[int]] = {}
+    for h, (i, j) in enumerate(zip(lo, hi, strict=True)):
+        if j - i >= _MIN_SAMPLES and np.isfinite(y[i:j]).all():
+            by_len.setdefault(int(j - i), []).append(h)
+    out, reach = {}, 1.5 * dt
+    for m, hs in by_len.items():
+        for c in range(0, len(hs), _CHUNK):
+            ch = hs[c : c + _CHUNK]
+            Y = np.concatenate([y[lo[h] : lo[h] + m] for h in ch], axis=1)  # (m, G·C)
+            u = np.concatenate([(tqs[h] - t[lo[h]]) / dt for h in ch])  # (G·n,)
+            V = CubicSpline(np.arange(m, dtype=float), Y, axis=0)(u)
+            V = V.reshape(len(ch), n, len(ch), C)
+            for k, h in enumerate(ch):
+                v = V[k, :, k, :].copy()
+                tq = tqs[h]
+                v[(tq < t[lo[h]] - reach) | (tq > t[lo[h] + m - 1] + reach)] = np.nan
+                out[h] = v
+    return out
 
 
 def _same_masks(fin: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:

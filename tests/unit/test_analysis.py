@@ -96,6 +96,24 @@ def test_phase_average_columns_are_fitted_as_if_alone():
     assert pa["pitch_deg_mean"].notna().all()
 
 
+def test_phase_average_gap_free_half_strokes_fitted_together_as_one_by_one(monkeypatch):
+    # Equally spaced gap-free half-strokes share stacked spline fits in the sample index (a
+    # cubic spline does not change under t = t_i + k dt); the rest, and everything when
+    # that path is switched off, get one fit each. Both give the same numbers.
+    from dfpipe.pipeline.analysis import stats
+
+    wings, beats = _tables(n_beats=8, noise=0.5)
+    wings.loc[wings.index[[300, 301]], "pitch_deg"] = np.nan  # one half-stroke with a gap
+    batched = phase_average(wings, beats, n=40)
+    fits = []
+    gap_free = stats._gap_free_fits
+    monkeypatch.setattr(stats, "_gap_free_fits", lambda *a: fits.append(gap_free(*a)) or {})
+    general = phase_average(wings, beats, n=40)
+    assert sum(map(len, fits)) == 8 * 2 - 1  # all half-strokes but the gapped one
+    pd.testing.assert_frame_equal(batched, general, rtol=1e-10, atol=1e-10)
+    assert batched["pitch_deg_mean"].notna().all() and (batched["n_halfstrokes"] == 8).all()
+
+
 def test_phase_average_sd_is_the_noise_across_trials():
     parts = [_tables(n_beats=20, noise=1.0, trial=f"t{k}", seed=k) for k in range(3)]
     wings = pd.concat([p[0] for p in parts])
