@@ -8,14 +8,24 @@ state, no GUI backend, nothing left open between figures.
 from __future__ import annotations
 
 import base64
+import gc
 import io
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from functools import cache
 
 import numpy as np
 
 from ..errors import MissingExtra
 
-__all__ = ["Figure", "MissingMatplotlib", "figure", "png_base64", "require_matplotlib"]
+__all__ = [
+    "Figure",
+    "MissingMatplotlib",
+    "figure",
+    "gc_paused",
+    "png_base64",
+    "require_matplotlib",
+]
 
 INSTALL_HINT = "the report needs matplotlib: pip install 'dfpipe[report]'"
 DPI = 90
@@ -32,6 +42,23 @@ def require_matplotlib() -> None:
         import matplotlib  # noqa: F401
     except ImportError as exc:
         raise MissingMatplotlib(INSTALL_HINT) from exc
+
+
+@contextmanager
+def gc_paused() -> Iterator[None]:
+    """No cyclic garbage collection while the figures are drawn.
+
+    matplotlib makes hundreds of thousands of small objects per page, which set off a full
+    collection again and again (a fifth of the page's time); the figures' cycles are freed
+    by the collection after it.
+    """
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
 
 
 def Figure(width: float, height: float):
@@ -73,16 +100,64 @@ def figure(
         hspace=hspace,
         wspace=wspace,
     )
-    axes = fig.subplots(nrows, ncols, squeeze=False, gridspec_kw=grid, **kw)
-    from matplotlib.ticker import MaxNLocator
+    import matplotlib
 
+    # A fixed title height (just above the axes, as no tick labels are at the top): with
+    # the automatic one every axes measured its x axis, making ticks for it, at each draw.
+    with matplotlib.rc_context({"axes.titley": 1.0}):
+        axes = fig.subplots(nrows, ncols, squeeze=False, gridspec_kw=grid, **kw)
     for ax in axes.flat:
         ax.grid(True, lw=0.4, alpha=0.5)
         ax.tick_params(labelsize=8)
-        # Few ticks: drawing tick objects is most of the time of a many-panel figure.
-        ax.xaxis.set_major_locator(MaxNLocator(5))
-        ax.yaxis.set_major_locator(MaxNLocator(3))
+        # Few ticks: making tick objects is most of the time of a many-panel figure.
+        ax.xaxis.set_major_locator(_in_view_locator(5))
+        ax.yaxis.set_major_locator(_in_view_locator(3))
     return fig, axes
+
+
+@cache
+def _in_view_class() -> type:
+    from matplotlib.ticker import MaxNLocator
+
+    class InView(MaxNLocator):
+        """MaxNLocator without the ticks beyond the view limits it adds."""
+
+        def __call__(self):
+            locs = np.asarray(super().__call__())
+            lo, hi = sorted(self.axis.get_view_interval())
+            eps = 1e-9 * (hi - lo)
+            return locs[(locs >= lo - eps) & (locs <= hi + eps)]
+
+    return InView
+
+
+def _in_view_locator(nbins: int):
+    """matplotlib's MaxNLocator(nbins) without the ticks beyond the view limits it adds
+    (about a third of them): they are never drawn, but matplotlib makes a tick object, five
+    artists, for each."""
+    return _in_view_class()(nbins)
+
+
+def legend_above(ax, ncol: int) -> None:
+    """The axes' legend in one row just above it, right-aligned, off the data."""
+    ax.legend(
+        fontsize=7,
+        loc="lower right",
+        bbox_to_anchor=(1.0, 1.0),
+        ncol=ncol,
+        frameon=False,
+        borderaxespad=0.1,
+    )
+
+
+def figure_legend(fig, ax, ncol: int) -> None:
+    """The legend of ``ax`` (e.g. the stations, the same in every panel) once, centred at
+    the top of the figure, above the panels' titles (give the figure top=0.6)."""
+    handles, labels = ax.get_legend_handles_labels()
+    fig.legend(
+        handles, labels, loc="upper center", bbox_to_anchor=(0.5, 1.0), ncol=ncol, fontsize=8,
+        frameon=False,
+    )  # fmt: skip
 
 
 def png_base64(fig) -> str:
@@ -107,6 +182,34 @@ def lines(
         st.setdefault("color", COLORS[i % len(COLORS)])
         st.setdefault("lw", 0.9)
         ax.plot(t, y, label=label, **st)
+
+
+def bands(ax, items: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, str]]) -> None:
+    """Filled bands from lo to hi over x, one colour each, as one PolyCollection.
+
+    items : [(x (N,), lo (N,), hi (N,), colour)]; a band breaks where x, lo or hi is NaN.
+    (One fill_between per band made a third of a twelve-panel figure's time.)
+    """
+    from matplotlib.collections import PolyCollection
+
+    verts, colors = [], []
+    for x, lo, hi, color in items:
+        ok = np.isfinite(x) & np.isfinite(lo) & np.isfinite(hi)
+        d = np.diff(np.concatenate([[0], ok.astype(np.int8), [0]]))
+        for a, b in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1), strict=True):
+            if b - a >= 2:
+                xs = np.concatenate([x[a:b], x[a:b][::-1]])
+                verts.append(np.column_stack([xs, np.concatenate([hi[a:b], lo[a:b][::-1]])]))
+                colors.append(color)
+    if verts:
+        ax.add_collection(PolyCollection(verts, facecolors=colors, alpha=0.15, linewidths=0))
+
+
+def vline(ax, x: float) -> None:
+    """A thin black vertical line at x over the axes' height (axvline, without its rescale
+    of every line already there)."""
+    ax.plot([x, x], [0, 1], transform=ax.get_xaxis_transform(), color="k", lw=0.5,
+            scalex=False, scaley=False)  # fmt: skip
 
 
 def shade(ax, t: np.ndarray, mask: np.ndarray, *, color: str, label: str) -> None:

@@ -11,7 +11,8 @@ from __future__ import annotations
 import html
 import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ from ..errors import TrialError
 from ..io import atomic_write, read_metadata, read_table
 from . import data as D
 from . import figures as F
+from . import helper as H
 
 __all__ = ["TrialTables", "build_trial_report", "load_tables", "write_trial_report"]
 
@@ -307,7 +309,7 @@ def _sec_reprojection(T: TrialTables, P: _Page) -> None:
     ax[0, 0].set(xlabel="distance digitised ↔ reprojected (px)", ylabel="marker views")
     ax[0, 1].set(xlabel="time (s)", ylabel="median over markers (px)")
     ax[0, 0].legend(fontsize=8)
-    ax[0, 1].legend(fontsize=8)
+    F.legend_above(ax[0, 1], ncol=len(rig.names))
     body = (
         _img(fig, "reprojection error histogram and over time")
         + _note(
@@ -390,7 +392,7 @@ def _sec_markers(T: TrialTables, P: _Page) -> None:
                 return how(pad.reshape(-1, step, a.shape[1]), axis=1)
 
     h = 0.9 + 0.13 * len(names)
-    fig, ax = F.figure(2, 1, 11, 2 * h + 0.6, left=1.05, right=0.9, hspace=0.3)
+    fig, ax = F.figure(2, 1, 11, 2 * h + 0.6, left=1.05, right=1.25, hspace=0.14)
     extent = (t[0], t[-1] if len(t) > 1 else t[0] + 1, len(names) - 0.5, -0.5)
     cmap = _cmap("viridis")
     finite = res[np.isfinite(res)]
@@ -507,7 +509,7 @@ def _sec_rigid(T: TrialTables, P: _Page) -> None:
         a.axhline(0, color="k", lw=0.5)
         a.set_ylabel(f"Δd ({T.unit})", fontsize=8)
         a.set_title(f"{g}: distance − its mean", fontsize=9, loc="left")
-        a.legend(fontsize=7, loc="upper right", ncol=3)
+        F.legend_above(a, ncol=3)
         gm = mad[idx]
         rows.append(
             [g, len(idx), float(np.nanmean(gm)), float(np.nanmin(gm)), float(np.nanmax(gm))]
@@ -644,7 +646,7 @@ def _sec_body(T: TrialTables, P: _Page) -> None:
     for i, c in enumerate(("omega_x", "omega_y", "omega_z")):
         a = ax[i, 0]
         F.shade(a, t, use_q, color="#9467bd", label="table uses quaternion ω")
-        a.plot(t[keep], w[keep, i], color="0.6", lw=3.0, alpha=0.7, label=f"{c} (table)")
+        a.plot(t[keep], w[keep, i], color="0.6", lw=3.0, alpha=0.7, label="body.parquet")
         a.plot(
             t[keep],
             w_e[keep, i],
@@ -657,7 +659,7 @@ def _sec_body(T: TrialTables, P: _Page) -> None:
             t[keep], w_q[keep, i], color=F.COLORS[1], lw=0.8, ls=":", label="quaternion (eq. 4.15)"
         )
         a.set_ylabel(f"{c} (rad/s)", fontsize=8)
-        a.legend(fontsize=7, loc="upper right", ncol=4)
+    F.legend_above(ax[0, 0], ncol=4)
     ax[-1, 0].set_xlabel("time (s)")
     src = b["omega_source"].value_counts().to_dict()
     P.data["omega"] = {
@@ -691,7 +693,7 @@ def _sec_wings(T: TrialTables, P: _Page) -> None:
     wings = [x for x in D.WINGS if any(k[0] == x for k in groups)]
     stations = [s for s in STATIONS if any(k[1] == s for k in groups)]
     cols = ("stroke_deg", "deviation_deg", "pitch_deg")
-    fig, ax = F.figure(len(wings), 3, 12, 2.0 * len(wings) + 0.6, sharex=True, wspace=0.22)
+    fig, ax = F.figure(len(wings), 3, 12, 2.0 * len(wings) + 0.9, top=0.6, sharex=True, wspace=0.22)
     data: dict[str, Any] = {}
     for i, wing in enumerate(wings):
         for j, c in enumerate(cols):
@@ -720,8 +722,7 @@ def _sec_wings(T: TrialTables, P: _Page) -> None:
                 a.set_title(c, fontsize=9)
             if j == 0:
                 a.set_ylabel(wing, fontsize=9)
-            if i == 0 and j == 0:
-                a.legend(fontsize=7, ncol=len(stations))
+    F.figure_legend(fig, ax[0, 0], ncol=len(stations))
     for j in range(3):
         ax[-1, j].set_xlabel("time (s)", fontsize=8)
     P.data["wings"] = data
@@ -763,7 +764,7 @@ def _sec_planes(T: TrialTables, P: _Page) -> None:
         )
     # Side view of the body frame: each pair's stroke plane as a line through the mean hinge.
     if h is not None and len(sp):
-        fig, ax = F.figure(1, 1, 5.5, 3.6)
+        fig, ax = F.figure(1, 1, 7.0, 3.6, right=1.6)
         a = ax[0, 0]
         for k, r in enumerate(sp.itertuples()):
             ws = ("LF", "RF") if r.pair == "fore" else ("LH", "RH")
@@ -786,7 +787,7 @@ def _sec_planes(T: TrialTables, P: _Page) -> None:
         a.axvline(0, color="k", lw=0.5)
         a.set_aspect("equal")
         a.set(xlabel=f"body x ({T.unit}, forward)", ylabel=f"body z ({T.unit}, up)")
-        a.legend(fontsize=7)
+        a.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0)
         body = _img(fig, "stroke planes, side view") + body
     P.section(
         "planes",
@@ -829,42 +830,86 @@ def _sec_wingbeats(T: TrialTables, P: _Page) -> None:
         return
     cols = [c[: -len("_mean")] for c in pa_.columns if c.endswith("_mean")]
     wings = [x for x in D.WINGS if x in set(pa_["wing"])]
-    fig, ax = F.figure(len(wings), len(cols), 12, 2.0 * len(wings) + 0.6, sharex=True, wspace=0.22)
+    stations = [s for s in STATIONS if s in set(pa_["station"])]
+    curves = {(str(k[0]), str(k[1])): g for k, g in pa_.groupby(["wing", "station"], sort=False)}
+    fig, ax = F.figure(
+        len(wings), len(cols), 12, 2.0 * len(wings) + 0.9, top=0.6, sharex=True, wspace=0.22
+    )
+    data: dict[str, Any] = {}
+    bands: dict[tuple[int, int], list] = {}
     for i, wing in enumerate(wings):
+        for k, st in enumerate(stations):
+            s = curves.get((wing, st))
+            if s is None:
+                continue
+            # Downstroke on phase 0–1, upstroke on 1–2: one wingbeat left to right.
+            x = np.where(s["half"] == "up", 1.0, 0.0) + s["phase"].to_numpy(dtype=float)
+            o = np.argsort(x, kind="stable")
+            d = data[f"{wing}/{st}"] = {"x": _series(x[o])}
+            for j, c in enumerate(cols):
+                m, sd = s[f"{c}_mean"].to_numpy()[o], s[f"{c}_sd"].to_numpy()[o]
+                a = ax[i, j]
+                a.plot(x[o], m, color=F.COLORS[k], lw=0.9, label=st)
+                bands.setdefault((i, j), []).append((x[o], m - sd, m + sd, F.COLORS[k]))
+                d[f"{c}_mean"], d[f"{c}_sd"] = _series(m), _series(sd)
+            d["n_halfstrokes"] = s["n_halfstrokes"].to_numpy()[o].tolist()
         for j, c in enumerate(cols):
             a = ax[i, j]
-            for k, st in enumerate([s for s in STATIONS if s in set(pa_["station"])]):
-                s = pa_[(pa_["wing"] == wing) & (pa_["station"] == st)]
-                # Downstroke on phase 0–1, upstroke on 1–2: one wingbeat left to right.
-                x = np.where(s["half"] == "up", 1.0, 0.0) + s["phase"].to_numpy(dtype=float)
-                o = np.argsort(x, kind="stable")
-                m, sd = s[f"{c}_mean"].to_numpy()[o], s[f"{c}_sd"].to_numpy()[o]
-                a.plot(x[o], m, color=F.COLORS[k], lw=0.9, label=st)
-                P.data.setdefault("wingbeats", {}).setdefault(f"{wing}/{st}", {"x": _series(x[o])})[
-                    f"{c}_mean"
-                ] = _series(m)
-                a.fill_between(x[o], m - sd, m + sd, color=F.COLORS[k], alpha=0.15, lw=0)
             if i == 0:
                 a.set_title(f"{c} (mean ± sd)", fontsize=9)
             if j == 0:
                 a.set_ylabel(wing, fontsize=9)
-            a.axvline(1.0, color="k", lw=0.5)
-    ax[0, 0].legend(fontsize=7)
+            F.bands(a, bands.get((i, j), []))
+            F.vline(a, 1.0)  # the reversal
+    F.figure_legend(fig, ax[0, 0], ncol=len(stations))
     for j in range(len(cols)):
         ax[-1, j].set_xlabel("phase (0–1 down, 1–2 up)", fontsize=8)
-    n = wb.groupby(["wing", "station"]).size()
-    rows = [[wg, st, int(k)] for (wg, st), k in n.items()]
+    P.data["wingbeats"] = data
+    head, rows = _wingbeat_table(wb)
+    P.data["wingbeat_table"] = {"columns": head, "rows": rows}
     P.section(
         "wingbeats",
         title,
         _img(fig, "per-wingbeat ensembles")
         + _note(
             "Phase-averaged wing angles over complete wingbeats (wingbeats.parquet, "
-            "dfpipe.pipeline.analysis.phase_average)."
+            "dfpipe.pipeline.analysis.phase_average): mean (line) ± SD (band) of the "
+            "half-strokes, each resampled on its own phase."
         )
-        + "<details><summary>wingbeats per wing "
-        "and station</summary>" + _table(["wing", "station", "wingbeats"], rows) + "</details>",
+        + "<h3>wingbeats.parquet per wing and station (mean over its wingbeats)</h3>"
+        + _table(head, rows, "wingbeats"),
     )
+
+
+WINGBEAT_COLUMNS = (
+    ("frequency_hz", "Hz"),
+    ("stroke_amplitude_deg", "stroke amplitude °"),
+    ("downstroke_fraction", "downstroke fraction"),
+    ("pitch_down_deg", "pitch down °"),
+    ("pitch_up_deg", "pitch up °"),
+    ("phase_deg", "phase °"),
+)
+
+
+def _wingbeat_table(wb: pd.DataFrame) -> tuple[list[str], list[list[Any]]]:
+    """Header and rows (wing, station, wingbeats, the means of WINGBEAT_COLUMNS)."""
+    cols = [(c, h) for c, h in WINGBEAT_COLUMNS if c in wb.columns]
+    g = wb.groupby(["wing", "station"], sort=False, observed=True)
+    mean, n = g[[c for c, _ in cols]].mean(), g.size()
+    order = sorted(
+        n.index,
+        key=lambda k: (D.WINGS.index(k[0]) if k[0] in D.WINGS else 9, _station_rank(k[1])),
+    )
+    rows = [
+        [str(w), str(s), int(n[(w, s)])]
+        + [None if not math.isfinite(v) else float(v) for v in mean.loc[(w, s)]]
+        for w, s in order
+    ]
+    return ["wing", "station", "wingbeats", *(h for _, h in cols)], rows
+
+
+def _station_rank(station: Any) -> int:
+    return STATIONS.index(station) if station in STATIONS else len(STATIONS)
 
 
 SECTIONS = (
@@ -912,39 +957,104 @@ def render_page(title: str, header: str, P: _Page) -> str:
     )
 
 
-def build_trial_report(T: TrialTables) -> str:
-    """The page of one trial as an HTML string."""
+def _draw(T: TrialTables, names: Sequence[str]) -> list[dict[str, Any]]:
+    """The named sections of SECTIONS, each as {"name", "toc", "sections", "data"}."""
+    by_name = {sec.__name__: sec for sec in SECTIONS}
+    parts = []
+    with F.gc_paused():
+        for name in names:
+            P = _Page()
+            by_name[name](T, P)
+            parts.append({"name": name, "toc": P.toc, "sections": P.sections, "data": P.data})
+    return parts
+
+
+def build_trial_report(T: TrialTables, helper: H.Helper | None = None) -> str:
+    """The page of one trial as an HTML string.
+
+    helper : a process drawing ``helper.HELPER_SECTIONS`` of the same tables (``go`` given);
+    this process draws the rest, and the helper's sections too if it failed.
+    """
     F.require_matplotlib()
+    names = [sec.__name__ for sec in SECTIONS]
+    mine = [n for n in names if helper is None or n not in H.HELPER_SECTIONS]
+    parts = {p["name"]: p for p in _draw(T, mine)}
+    if helper is not None:
+        theirs = [n for n in names if n not in parts]
+        got = helper.result()
+        if got is None or [p["name"] for p in got] != theirs:
+            got = _draw(T, theirs)  # the same code here: a real error shows itself
+        parts |= {p["name"]: p for p in got}
     P = _Page()
-    for sec in SECTIONS:
-        sec(T, P)
+    for n in names:
+        P.toc += [tuple(x) for x in parts[n]["toc"]]
+        P.sections += parts[n]["sections"]
+        P.data |= parts[n]["data"]
     return render_page(f"dfpipe report: {T.manifest.get('trial', T.out_dir.name)}", _header(T), P)
 
 
-def write_trial_report(trial: str | Path, out: str | Path | None = None) -> Path:
+def _resolve(trial: str | Path, out: str | Path | None) -> tuple[Any, Path]:
+    """(TrialConfig or None, output folder) of ``write_trial_report``'s arguments."""
+    trial = Path(trial)
+    if (trial / "trial.toml").is_file() or trial.name == "trial.toml":
+        from ..config import load_trial
+
+        cfg = load_trial(trial)
+        return cfg, Path(out) if out else cfg.root / "dfpipe"
+    if (trial / "manifest.json").is_file():
+        return None, Path(out) if out else trial
+    raise TrialError(trial, None, "neither a trial folder (trial.toml) nor a dfpipe output folder")
+
+
+def write_trial_report(
+    trial: str | Path,
+    out: str | Path | None = None,
+    *,
+    jobs: int | None = None,
+    helper: H.Helper | bool | None = True,
+) -> Path:
     """Write ``report.html`` into the trial's output folder and return its path.
 
     trial : the trial folder (with trial.toml), or an output folder itself (holding
     manifest.json; the reprojection and wand figures then need trial.toml and are skipped).
     out : the trial's output folder when not TRIAL/dfpipe.
+    jobs : processes drawing the figures, 1 or 2 (default ``helper.default_jobs()``: 2 when
+    a second core is idle). The page is the same either way.
+    helper : a helper process already started for these arguments (``helper.start``;
+    ``dfpipe.pipeline.report.write_trial_report`` starts it before importing this module),
+    False for none, True to start one here as ``jobs`` says.
     """
-    trial = Path(trial)
-    cfg = None
-    if (trial / "trial.toml").is_file() or trial.name == "trial.toml":
-        from ..config import load_trial
-
-        cfg = load_trial(trial)
-        out_dir = Path(out) if out else cfg.root / "dfpipe"
-    elif (trial / "manifest.json").is_file():
-        out_dir = Path(out) if out else trial
-    else:
-        raise TrialError(
-            trial, None, "neither a trial folder (trial.toml) nor a dfpipe output folder"
-        )
-    F.require_matplotlib()
-    T = load_tables(out_dir, cfg)
-    page = build_trial_report(T)
-    path = out_dir / "report.html"
-    with atomic_write(path) as tmp:
-        tmp.write_text(page, encoding="utf-8")
+    if helper is True:
+        helper = H.start(trial, out, jobs)
+    helper = helper or None
+    try:
+        cfg, out_dir = _resolve(trial, out)
+        F.require_matplotlib()
+        with locked_outputs(out_dir):
+            if helper is not None:
+                helper.go()  # it reads the tables only now, under our lock
+            page = build_trial_report(load_tables(out_dir, cfg), helper)
+            path = out_dir / "report.html"
+            with atomic_write(path) as tmp:
+                tmp.write_text(page, encoding="utf-8")
+    finally:
+        if helper is not None:
+            helper.stop()
     return path
+
+
+@contextmanager
+def locked_outputs(out_dir: Path) -> Iterator[None]:
+    """Hold a run's output folder as a run does (``outdir.FolderLock``; ``FolderBusy`` while
+    a run has it), after finishing the commit of a run killed within it (``outdir.recover``),
+    so what is read is one complete set and nothing is written beside a run's commit.
+
+    A folder that does not exist is not made: TrialError, the trial has not been run.
+    """
+    from ..outdir import FolderLock, recover
+
+    if not out_dir.is_dir():
+        raise TrialError(out_dir, None, "no output folder: run `dfpipe run` on the trial first")
+    with FolderLock(out_dir):
+        recover(out_dir)
+        yield

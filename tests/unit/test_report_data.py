@@ -91,3 +91,62 @@ def test_warnings_grouped_by_wording():
         "wings: <wing> <station>: NaN in # of # frame(s) (marker(s) or body pose missing)"
     )
     assert sum(len(m) for _, m in groups) == len(warns)
+
+
+def test_bands_break_at_nan_and_follow_their_bounds():
+    pytest.importorskip("matplotlib")
+    from dfpipe.pipeline.report import figures as F
+
+    _fig, ax = F.figure(1, 1, 4, 3)
+    x = np.linspace(0, 2, 9)
+    lo, hi = np.sin(x) - 0.5, np.sin(x) + 0.5
+    hi[4] = np.nan  # breaks the first band in two; a 1-sample piece draws nothing
+    lo2 = lo.copy()
+    lo2[1] = np.nan
+    F.bands(ax[0, 0], [(x, lo, hi, "#1f77b4"), (x, lo2, hi + 1, "#d62728")])
+    (pc,) = ax[0, 0].collections
+    paths = [p.vertices for p in pc.get_paths()]
+    assert len(paths) == 4  # [0:4], [5:9]; then [2:4], [5:9] ([0:1] is too short to fill)
+    first = paths[0][:8]  # PolyCollection closes each polygon with its first vertex
+    np.testing.assert_allclose(first[:4], np.column_stack([x[:4], hi[:4]]))
+    np.testing.assert_allclose(first[4:], np.column_stack([x[:4][::-1], lo[:4][::-1]]))
+    assert len(pc.get_facecolors()) == 4
+    # The band is in the axes' data limits (nothing clipped off).
+    assert ax[0, 0].dataLim.y1 >= np.nanmax(hi + 1) and ax[0, 0].dataLim.y0 <= np.nanmin(lo)
+
+
+def test_figure_ticks_stay_in_view():
+    pytest.importorskip("matplotlib")
+    from matplotlib.ticker import MaxNLocator
+
+    from dfpipe.pipeline.report import figures as F
+
+    _fig, ax = F.figure(2, 1, 6, 4, sharex=True)
+    for a, (lo, hi) in zip(ax[:, 0], [(0.013, 0.117), (-31.5, 42.2)], strict=True):
+        a.set_xlim(0.013, 0.117)
+        a.set_ylim(lo, hi)
+    for axis, (lo, hi), n in (
+        (ax[0, 0].xaxis, (0.013, 0.117), 5),
+        (ax[1, 0].yaxis, (-31.5, 42.2), 3),
+    ):
+        locs = axis.get_majorticklocs()
+        assert len(locs) >= 2 and np.all((locs >= lo) & (locs <= hi)), locs
+        # The ticks MaxNLocator gives inside the view, none of the ones beyond it.
+        plain = np.asarray(MaxNLocator(n).tick_values(lo, hi))
+        np.testing.assert_allclose(locs, plain[(plain >= lo) & (plain <= hi)])
+        assert len(plain) > len(locs)
+
+
+def test_two_report_processes_only_with_an_idle_core(monkeypatch):
+    import os
+
+    from dfpipe.pipeline.report import helper
+
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    for load, jobs in ((0.2, 2), (1.0, 2), (1.6, 1), (3.0, 1)):
+        monkeypatch.setattr(os, "getloadavg", lambda load=load: (load, load, load))
+        assert helper.default_jobs() == jobs, load
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0}, raising=False)
+    monkeypatch.setattr(os, "getloadavg", lambda: (0.0, 0.0, 0.0))
+    assert helper.default_jobs() == 1
+    assert helper.start("unused", None, jobs=1) is None
