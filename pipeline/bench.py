@@ -232,9 +232,17 @@ def integrate_body_omega(omega: Callable[[np.ndarray], np.ndarray], t: np.ndarra
     ~1e-10 rad, far below anything the benchmark resolves), renormalised at the samples.
     """
 
-    def rhs(tt, q):
-        wv = omega(np.asarray(tt))
-        return 0.5 * np.concatenate([[-q[1:] @ wv], q[0] * wv + np.cross(q[1:], wv)])
+    def rhs(tt, q):  # scalar arithmetic: called ~10⁴ times with one sample
+        wx, wy, wz = omega(np.asarray(tt)).tolist()
+        q0, q1, q2, q3 = q.tolist()
+        return np.array(
+            [
+                -0.5 * (q1 * wx + q2 * wy + q3 * wz),
+                0.5 * (q0 * wx + q2 * wz - q3 * wy),
+                0.5 * (q0 * wy + q3 * wx - q1 * wz),
+                0.5 * (q0 * wz + q1 * wy - q2 * wx),
+            ]
+        )
 
     sol = solve_ivp(
         rhs, (t[0], t[-1]), [1.0, 0, 0, 0], t_eval=t, method="DOP853", rtol=1e-12, atol=1e-13
