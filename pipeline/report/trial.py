@@ -632,7 +632,7 @@ def _sec_body(T: TrialTables, P: _Page) -> None:
     )
 
     # ω both ways, recomputed from the table's smoothed angles and quaternion by central
-    # differences (the stage uses the LOWESS derivatives, so they differ slightly).
+    # differences (the stage uses its smoother's own derivatives, so they differ slightly).
     e = np.deg2rad(np.unwrap(ang, period=360.0, axis=0))
     e_dot = np.gradient(e, dt, axis=0) if len(t) > 2 else np.full_like(e, np.nan)
     q = b[["qw", "qx", "qy", "qz"]].to_numpy(dtype=float)
@@ -675,7 +675,7 @@ def _sec_body(T: TrialTables, P: _Page) -> None:
         + _note(
             "Grey: ω of body.parquet (body frame). Dashed and dotted: ω recomputed here from the "
             "table's smoothed Euler angles and quaternion by central differences (the stage uses "
-            "the LOWESS derivatives). Source in use: "
+            "its smoother's own derivatives). Source in use: "
             + ", ".join(f"{_esc(k)} in {v} frames" for k, v in src.items())
             + "."
         ),
