@@ -43,6 +43,7 @@ K points per plumb row.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -560,6 +561,7 @@ class _Bundle:
     def residuals(self, x):
         return (self.predict(x) - self.obs.uv).ravel()
 
+    @functools.cached_property
     def _blocks(self) -> list[tuple[np.ndarray, np.ndarray, int]]:
         """(observations, first column, width) of each block of parameters a residual
         depends on: pose (cameras 2…), intrinsics, wand frame, background point."""
@@ -575,23 +577,30 @@ class _Bundle:
             (bgo, self.off_bg + 3 * (pt[bgo] - 2 * self.n_wand), 3),
         ]
 
-    def _sparse(self, values: list[np.ndarray]) -> scipy.sparse.csr_matrix:
-        """The (2n, size) matrix with the blocks' entries: values[b] (n_b, 2, width_b)."""
-        rows, cols, data = [], [], []
-        for (i, start, width), v in zip(self._blocks(), values, strict=True):
+    @functools.cached_property
+    def _pattern(self) -> tuple[np.ndarray, np.ndarray]:
+        """(rows, cols) of every block entry, in the order ``_sparse`` takes its values
+        (fixed for the adjustment: built once, not per Jacobian)."""
+        rows, cols = [], []
+        for i, start, width in self._blocks:
             c = start[:, None] + np.arange(width)  # (n_b, width)
             rows.append(np.repeat(2 * i[:, None] + np.arange(2), width, axis=1).ravel())
             cols.append(np.repeat(c[:, None, :], 2, axis=1).ravel())
-            data.append(np.broadcast_to(v, (len(i), 2, width)).ravel())
-        n = len(self.obs.cam)
+        return np.concatenate(rows), np.concatenate(cols)
+
+    def _sparse(self, values: list[np.ndarray]) -> scipy.sparse.csr_matrix:
+        """The (2n, size) matrix with the blocks' entries: values[b] (n_b, 2, width_b)."""
+        data = [
+            np.broadcast_to(v, (len(i), 2, width)).ravel()
+            for (i, _, width), v in zip(self._blocks, values, strict=True)
+        ]
         return scipy.sparse.csr_matrix(
-            (np.concatenate(data), (np.concatenate(rows), np.concatenate(cols))),
-            shape=(2 * n, self.size),
+            (np.concatenate(data), self._pattern), shape=(2 * len(self.obs.cam), self.size)
         )
 
     def sparsity(self) -> scipy.sparse.csr_matrix:
         """Which parameters each residual (2 per observation: u, v) depends on."""
-        return self._sparse([np.ones((1, 2, w)) for _, _, w in self._blocks()])
+        return self._sparse([np.ones((1, 2, w)) for _, _, w in self._blocks])
 
     def jacobian(self, x) -> scipy.sparse.csr_matrix:
         """d residuals / d x (2n, size), analytic: the chain through ``_project``.
@@ -621,7 +630,7 @@ class _Bundle:
         P[:, :, 2] = -xn / z[:, None]
         A = D @ P
         B = A @ R[cam]  # d uv / d X
-        blocks = self._blocks()
+        blocks = self._blocks
         # pose of cameras 2…: [d/dφ | d/dt]
         mv = blocks[0][0]
         Jr = _right_jacobian(cams.rvec[cam[mv]])

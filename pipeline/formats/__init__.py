@@ -90,14 +90,17 @@ def track_files(cfg: TrialConfig) -> list[Path]:
     return [*src.files, *([src.offsets_file] if src.offsets_file else [])]
 
 
+# The formats whose one file holds every camera: path, cameras → PointTable
+_READERS = {"dltdv": dltdv.read_xypts, "dltdv-tsv": dltdv_tsv.read, "argus": argus.read}
+
+
 def _per_camera(cfg: TrialConfig) -> tuple[list[np.ndarray], tuple[str, ...]]:
     """Each camera's points as its file holds them: C arrays (F_c, P, 2) px, point names."""
     src, C = source(cfg), cfg.cameras.n
     if src.format == "dlc":
         cams = dlc.read_all(list(src.files), src.bodyparts, src.likelihood_min)
         return [c.data for c in cams], cams[0].names
-    reader = {"dltdv": dltdv.read_xypts, "dltdv-tsv": dltdv_tsv.read, "argus": argus.read}
-    tab = reader[src.format](src.files[0], C)
+    tab = _READERS[src.format](src.files[0], C)
     return [tab.data[:, :, c] for c in range(C)], tab.names
 
 
@@ -162,23 +165,21 @@ def read_tracks(cfg: TrialConfig) -> PointTable:
     if cfg.tracks is None or cfg.tracks_3d:
         raise ValueError("read_tracks: the trial has no 2D tracks")
     src = source(cfg)
-    if src.format != "dlc" and src.pixel_offsets is None and not any(src.frame_offsets or ()):
+    plain = src.pixel_offsets is None and not any(src.frame_offsets or ())
+    if plain and src.format != "dlc":
         # One file holds every camera, as the trial uses it: its (read-only) array as is,
         # not a copy (at 100,000 frames the tracks are 190 MB).
-        reader = {"dltdv": dltdv.read_xypts, "dltdv-tsv": dltdv_tsv.read, "argus": argus.read}
-        tab = reader[src.format](src.files[0], cfg.cameras.n)
+        tab = _READERS[src.format](src.files[0], cfg.cameras.n)
         return PointTable(cfg.tracks, tab.data, tuple(tab.names))
-    if src.format == "dlc" and src.pixel_offsets is None and not any(src.frame_offsets or ()):
+    stacked = None
+    if plain:  # DeepLabCut: the cameras written into one array in their threads
         stacked = dlc.read_stacked(list(src.files), src.bodyparts, src.likelihood_min)
-        if stacked is not None:
-            data, names = stacked
-            if cfg.cameras.origin == "bottom-left":
-                heights = np.array([h for _, h in cfg.cameras.image_size], dtype=float)
-                data[..., 1] = heights[:, None].T - data[..., 1]  # (F, P, C) − (1, C)
-            return PointTable(cfg.tracks, data, tuple(names))
-    cams, names = _per_camera(cfg)
-    cams = _add_pixel_offsets(cfg, cams)
+    if stacked is None:
+        cams, names = _per_camera(cfg)
+        data = _align(cfg, _add_pixel_offsets(cfg, cams))  # a new array
+    else:
+        data, names = stacked
     if src.format == "dlc" and cfg.cameras.origin == "bottom-left":
-        heights = [h for _, h in cfg.cameras.image_size]
-        cams = [uv * [1.0, -1.0] + [0.0, float(h)] for uv, h in zip(cams, heights, strict=True)]
-    return PointTable(cfg.tracks, _align(cfg, cams), tuple(names))
+        heights = np.array([h for _, h in cfg.cameras.image_size], dtype=float)  # (C,)
+        data[..., 1] = heights - data[..., 1]  # DeepLabCut's pixels are top-left
+    return PointTable(cfg.tracks, data, tuple(names))

@@ -1013,15 +1013,10 @@ def write_trial_report(
     jobs: int | None = None,
     helper: H.Helper | bool | None = True,
 ) -> Path:
-    """Write ``report.html`` into the trial's output folder and return its path.
+    """``dfpipe.pipeline.report.write_trial_report`` (trial, out, jobs as there), which
+    starts the helper before importing this module and passes it in.
 
-    trial : the trial folder (with trial.toml), or an output folder itself (holding
-    manifest.json; the reprojection and wand figures then need trial.toml and are skipped).
-    out : the trial's output folder when not TRIAL/dfpipe.
-    jobs : processes drawing the figures, 1 or 2 (default ``helper.default_jobs()``: 2 when
-    a second core is idle). The page is the same either way.
-    helper : a helper process already started for these arguments (``helper.start``;
-    ``dfpipe.pipeline.report.write_trial_report`` starts it before importing this module),
+    helper : a helper process already started for these arguments (``helper.start``),
     False for none, True to start one here as ``jobs`` says.
     """
     if helper is True:
