@@ -11,9 +11,10 @@ form of the problem they pose): one centre shared by all markers, one radius per
 
 over the frames f where marker k is seen. For a fixed c the best r_k is the mean distance,
 so the radii are eliminated (variable projection) and ``scipy.optimize.least_squares``
-(Levenberg–Marquardt) works on c alone, with the exact Jacobian −(u_kf − ū_k), u the unit
-vector c → m. The initial guess is the Gamage–Lasenby (2002) closed form, the linear
-least-squares solution of the algebraic error Σ (|m − c|² − r_k²)²:
+(Levenberg–Marquardt, on the compressed problem of ``lsq.fit_compressed``) works on c alone,
+with the exact Jacobian −(u_kf − ū_k), u the unit vector c → m. The initial guess is the
+Gamage–Lasenby (2002) closed form, the linear least-squares solution of the algebraic error
+Σ (|m − c|² − r_k²)²:
 
     2 Σ_k Σ_f d dᵀ · c = Σ_k Σ_f d (|m|² − ⟨|m|²⟩_k),   d = m − ⟨m⟩_k.
 
@@ -35,7 +36,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
+
+from .lsq import fit_compressed
 
 __all__ = ["MIN_SPREAD", "HingeFit", "fit_hinge", "gamage_lasenby"]
 
@@ -184,60 +186,57 @@ def fit_hinge(
     counts = ok.sum(axis=0).astype(float)
     if not (counts >= 2).any():
         return _failed(K, "no marker seen in two frames", n_samples)
-    f_idx, k_idx = np.nonzero(ok)
+    # Marker-major samples: each marker's are contiguous, so its sums are one reduceat.
+    k_idx, f_idx = np.nonzero(ok.T)
     pts = m[f_idx, k_idx]  # (N, 3)
+    n_k = counts[counts > 0].astype(np.intp)
+    starts = np.concatenate([[0], np.cumsum(n_k)[:-1]])
 
     def per_marker_mean(v: np.ndarray) -> np.ndarray:
         """(N, d) sample values → (N, d) the mean of each sample's marker."""
-        sums = np.stack([np.bincount(k_idx, weights=c, minlength=K) for c in v.T], axis=1)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            return (sums / counts[:, None])[k_idx]
+        return np.repeat(np.add.reduceat(v, starts, axis=0) / n_k[:, None], n_k, axis=0)
 
-    def residuals(c: np.ndarray) -> np.ndarray:
-        dist = np.linalg.norm(pts - c, axis=1)[:, None]
-        return (dist - per_marker_mean(dist))[:, 0]
-
-    def jacobian(c: np.ndarray) -> np.ndarray:
+    def fun_jac(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Residuals |m − c| − r_k (N,) and their Jacobian −(u − ū_k) (N, 3)."""
         diff = pts - c
-        u = diff / np.linalg.norm(diff, axis=1)[:, None]
-        return -(u - per_marker_mean(u))
+        dist = np.sqrt(np.einsum("ni,ni->n", diff, diff))[:, None]
+        u = diff / dist
+        return (dist - per_marker_mean(dist))[:, 0], per_marker_mean(u) - u
 
     def solve(c0: np.ndarray, basis: np.ndarray) -> np.ndarray:
         """Least squares over c = c⊥ + basis · x, from c0 (basis (3, d) orthonormal).
 
         x holds coordinates of c itself (not a step from c0) so that the relative
-        tolerances apply to the centre's size. Levenberg–Marquardt (MINPACK).
+        tolerances apply to the centre's size. Levenberg–Marquardt (MINPACK), on the
+        compressed problem (``lsq.fit_compressed``: the same iterates at a fraction of
+        the cost).
         """
         x0 = basis.T @ c0
         fixed = c0 - basis @ x0
-        sol = least_squares(
-            lambda x: residuals(fixed + basis @ x),
-            x0,
-            jac=lambda x: jacobian(fixed + basis @ x) @ basis,
-            method="lm",
-            xtol=1e-12,
-            ftol=1e-12,
-            gtol=1e-12,
-        )
+
+        def reduced(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            r, J = fun_jac(fixed + basis @ x)
+            return r, J @ basis
+
+        sol = fit_compressed(reduced, x0, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12)
         return fixed + basis @ sol.x
 
     c0 = gamage_lasenby(m) if x0 is None else np.asarray(x0, dtype=float)
     if not np.isfinite(c0).all():
         return _failed(K, "the closed-form initial guess is not finite", n_samples)
     c = solve(c0, np.eye(3))
-    lam, vec = np.linalg.eigh(jacobian(c).T @ jacobian(c))
+    r, J = fun_jac(c)
+    lam, vec = np.linalg.eigh(J.T @ J)
     planar = not (lam[-1] > 0 and np.sqrt(max(lam[0], 0.0) / lam[-1]) >= min_spread)
     held = False
     if planar:
         c, normal = _held_fit(pts, k_idx, counts, c0, anchor, solve, per_marker_mean)
         held = True
-    r = residuals(c)
+        r, J = fun_jac(c)
+        lam, vec = np.linalg.eigh(J.T @ J)
     dist = np.linalg.norm(pts - c, axis=1)
     radii = np.full(K, np.nan)
-    seen = counts > 0
-    radii[seen] = np.bincount(k_idx, weights=dist, minlength=K)[seen] / counts[seen]
-    J = jacobian(c)
-    lam, vec = np.linalg.eigh(J.T @ J)
+    radii[counts > 0] = np.add.reduceat(dist, starts) / n_k
     lam = np.clip(lam, 0.0, None)
     spread = float(np.sqrt(lam[0] / lam[-1])) if lam[-1] > 0 else 0.0
     rms = float(np.sqrt(np.mean(r**2)))

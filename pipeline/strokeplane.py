@@ -10,10 +10,10 @@ In body coordinates, for a left wing (right wings are mirrored y → −y before
 The deviation of the pitching axis from the stroke plane is θw = asin(z_S · a) (R_SW's R31).
 ``fit_stroke_plane`` finds γ, β, η minimising Σ θw² over every sample given (frames × wings
 of the pair × stations) with ``scipy.optimize.least_squares`` on the residuals θw and their
-exact Jacobian. Initial guess: for a fixed η the normal minimising Σ (n · a)² (≈ Σ θw²) is
-the eigenvector of the smallest eigenvalue of Σ a aᵀ; that 3 × 3 matrix is quadratic in
-(cos η, sin η), so a 1° grid over η costs one batched ``eigh`` and the best η on it seeds
-the fit.
+exact Jacobian (compressed to 4 residuals: ``lsq.fit_compressed``). Initial guess: for a
+fixed η the normal minimising Σ (n · a)² (≈ Σ θw²) is the eigenvector of the smallest
+eigenvalue of Σ a aᵀ; that 3 × 3 matrix is quadratic in (cos η, sin η), so a 1° grid over η
+costs one batched ``eigh`` and the best η on it seeds the fit.
 
 The cost does not change under z_S → −z_S nor η → η + 180°; the result is reported in the
 conventions' spelling: γ ∈ (−90°, 90°) (x_S toward the wing's own side), β ∈ (−90°, 90°)
@@ -27,7 +27,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares
+
+from .lsq import fit_compressed
 
 __all__ = [
     "StrokePlaneFit",
@@ -132,6 +133,70 @@ def deviations(R_BW1: np.ndarray, gamma: float, beta: float, eta: float) -> np.n
     return np.arcsin(np.clip(s, -1.0, 1.0))
 
 
+def _w_derivatives(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """w(p) = (cos η n, sin η n) with its derivatives: (6, 4) [w, ∂w/∂γ, ∂w/∂β, ∂w/∂η] and
+    the second derivatives (3, 3, 6) ∂²w/∂p_a∂p_b, p = (γ, β, η), n = z_S(γ, β)."""
+    g, b, e = p
+    cg, sg, cb, sb, ce, se = np.cos(g), np.sin(g), np.cos(b), np.sin(b), np.cos(e), np.sin(e)
+    n = np.array([cg * sb, sg * sb, cb])
+    n_g, n_b = np.array([-sg * sb, cg * sb, 0.0]), np.array([cg * cb, sg * cb, -sb])
+    n_gg, n_gb = np.array([-cg * sb, -sg * sb, 0.0]), np.array([-sg * cb, cg * cb, 0.0])
+
+    def even(v: np.ndarray) -> np.ndarray:  # (cos η v, sin η v)
+        return np.r_[ce * v, se * v]
+
+    def odd(v: np.ndarray) -> np.ndarray:  # ∂/∂η of even(v)
+        return np.r_[-se * v, ce * v]
+
+    W = np.stack([even(n), even(n_g), even(n_b), odd(n)], axis=1)
+    W2 = np.array(
+        [
+            [even(n_gg), even(n_gb), odd(n_g)],
+            [even(n_gb), even(-n), odd(n_b)],
+            [odd(n_g), odd(n_b), -even(n)],
+        ]
+    )
+    return W, W2
+
+
+def _solve(U: np.ndarray, p0: np.ndarray) -> np.ndarray:
+    """(γ, β, η) minimising Σ asin(U · w)², w = (cos η n, sin η n), from p0.
+
+    U : (N, 6) the samples' (x₁, y₁) rows. trf on the residuals and their exact Jacobian
+    (compressed: ``lsq.fit_compressed``) to 1e-10, then Newton steps with the exact Hessian.
+    The cost is flat along one direction (γ and η turn the pitching axis alike), where
+    trf's steps shrink only linearly and its stopping test is decided by rounding (a
+    1e-14 change of the input moved the end point by 2e-7°); Newton converges
+    quadratically, so the result is the minimum to rounding, the same on every machine.
+    """
+
+    def fun_jac(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        P = U @ _w_derivatives(p)[0]  # (N, 4): U · w and its derivatives
+        s = np.clip(P[:, 0], -1.0, 1.0)
+        k = 1.0 / np.sqrt(np.maximum(1.0 - s**2, 1e-300))
+        return np.arcsin(s), k[:, None] * P[:, 1:]
+
+    p = fit_compressed(fun_jac, p0, method="trf", xtol=1e-10, ftol=1e-10, gtol=1e-10).x
+    for _ in range(_NEWTON_STEPS):
+        W, W2 = _w_derivatives(p)
+        P = U @ W
+        s = np.clip(P[:, 0], -1.0, 1.0)
+        k = 1.0 / np.sqrt(np.maximum(1.0 - s**2, 1e-300))
+        r, D = np.arcsin(s), P[:, 1:]  # residuals; ∂s/∂p
+        J = k[:, None] * D
+        # ∇²(½Σr²) = JᵀJ + Σ r ∇²r, ∇²r = k U·∂²w + k³ s (U·∂w)(U·∂w)ᵀ
+        H = J.T @ J + W2 @ (U.T @ (r * k)) + D.T @ (D * (r * k**3 * s)[:, None])
+        step = np.linalg.solve(H, J.T @ r)
+        if not np.isfinite(step).all():
+            break
+        p = p - step
+    return p
+
+
+#: Newton steps after trf (from 1e-10 each step squares the error: two reach rounding).
+_NEWTON_STEPS = 2
+
+
 def fit_stroke_plane(R_BW1: np.ndarray, *, min_samples: int = 10) -> StrokePlaneFit:
     """γ, β, η minimising Σ θw² over the samples (thesis §4.1.6).
 
@@ -150,26 +215,10 @@ def fit_stroke_plane(R_BW1: np.ndarray, *, min_samples: int = 10) -> StrokePlane
         return StrokePlaneFit(
             nan, nan, nan, nan, len(R), (nan, nan, nan), f"{len(R)} samples, need ≥ {min_samples}"
         )
-    x1, y1 = R[:, :, 0], R[:, :, 1]
-
-    def residuals(p: np.ndarray) -> np.ndarray:
-        return deviations(R, *p)
-
-    def jacobian(p: np.ndarray) -> np.ndarray:
-        g, b, e = p
-        n = stroke_normal(g, b)
-        dn_dg = np.array([-np.sin(g) * np.sin(b), np.cos(g) * np.sin(b), 0.0])
-        dn_db = np.array([np.cos(g) * np.cos(b), np.sin(g) * np.cos(b), -np.sin(b)])
-        a = np.cos(e) * x1 + np.sin(e) * y1
-        da = -np.sin(e) * x1 + np.cos(e) * y1
-        s = np.clip(a @ n, -1.0, 1.0)
-        k = 1.0 / np.sqrt(np.maximum(1.0 - s**2, 1e-300))
-        return k[:, None] * np.stack([a @ dn_dg, a @ dn_db, da @ n], axis=1)
-
+    # (x₁, y₁) of each sample as one contiguous row: θw = asin(U · w(p)), w = (cos η n, sin η n)
+    U = np.concatenate([R[:, :, 0], R[:, :, 1]], axis=1)  # (N, 6)
     p0 = initial_guess(R)
-    sol = least_squares(
-        residuals, np.array(p0), jac=jacobian, method="trf", xtol=1e-15, ftol=1e-15, gtol=1e-15
-    )
-    g, b, e = canonical(*sol.x)
+    sol = _solve(U, np.array(p0))
+    g, b, e = canonical(*sol)
     rms = float(np.sqrt(np.mean(deviations(R, g, b, e) ** 2)))
     return StrokePlaneFit(g, b, e, rms, len(R), p0)

@@ -84,6 +84,33 @@ def _unit(v: np.ndarray) -> np.ndarray:
         return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
+def _top_eigenvectors(S: np.ndarray, iters: int = 3, tol: float = 1e-12) -> np.ndarray:
+    """Unit eigenvector (F, 3) of the largest eigenvalue of symmetric PSD matrices (F, 3, 3).
+
+    The largest right singular vector of centred points X is the top eigenvector of their
+    scatter XᵀX. Marker lines are nearly straight (λ2/λ1 ~ (noise / spread)² ≪ 1), so a few
+    power iterations from the scatter's largest column converge to rounding; batched
+    LAPACK ``eigh`` costs ~2 µs per 3 × 3 matrix, ten times the iterations. Matrices whose
+    iterate has not converged (relative residual |S v − λ v| / λ > ``tol``: points not
+    on a line, or λ1 ≈ λ2) are solved by ``eigh``, so the result is eigh's everywhere to
+    its accuracy (eps · λ1 / (λ1 − λ2)). Zero matrices give an arbitrary unit vector.
+    """
+    col = np.argmax(np.einsum("fii->fi", S), axis=1)
+    v = np.take_along_axis(S, col[:, None, None], axis=2)[..., 0]  # S e_col: in the top space
+    with np.errstate(invalid="ignore", divide="ignore"):
+        for _ in range(iters):
+            v = np.einsum("fij,fj->fi", S, v)
+            v /= np.sqrt(np.einsum("fi,fi->f", v, v))[:, None]
+        Sv = np.einsum("fij,fj->fi", S, v)
+        lam = np.einsum("fi,fi->f", v, Sv)
+        Sv -= lam[:, None] * v
+        res = np.sqrt(np.einsum("fi,fi->f", Sv, Sv)) / lam
+    redo = ~(res <= tol) & np.isfinite(S).all(axis=(1, 2))
+    if redo.any():
+        v[redo] = np.linalg.eigh(S[redo])[1][:, :, -1]
+    return v
+
+
 def line_directions(points: np.ndarray, order: np.ndarray | None = None) -> np.ndarray:
     """Direction (F, 3) of the least-squares (SVD) line through each frame's points (F, N, 3).
 
@@ -97,11 +124,7 @@ def line_directions(points: np.ndarray, order: np.ndarray | None = None) -> np.n
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(ok[..., None], p, 0.0).sum(axis=1) / n[:, None]
     X = np.where(ok[..., None], p - mean[:, None, :], 0.0)
-    # The largest right singular vector of X is the top eigenvector of its 3 × 3 scatter
-    # XᵀX: batched eigh of the scatter is ~2× faster than SVDs of the (N, 3) point sets, and
-    # as accurate for a line (error ~ eps · λ1 / (λ1 − λ2), the points' spread along the
-    # line against across it).
-    v = np.linalg.eigh(np.einsum("fni,fnj->fij", X, X))[1][:, :, -1]  # (F, 3)
+    v = _top_eigenvectors(np.einsum("fni,fnj->fij", X, X))
     if order is not None:
         w = np.asarray(order, dtype=float)
         # The projections' covariance with the order: positive → increasing along v.

@@ -24,6 +24,7 @@ import pandas as pd
 
 from ..config import STATIONS, WINGS, TrialConfig, WingConfig
 from ..hinge import MIN_SPREAD, HingeFit, fit_hinge
+from ..parallel import thread_map
 from ..runner import Context, Stage, StageResult, Table
 from ..smoothing import lowess, window_samples
 from ..strokeplane import StrokePlaneFit, fit_stroke_plane
@@ -65,31 +66,65 @@ def _layout(wing: WingConfig) -> tuple[list[int], dict, tuple | None, list[int]]
     return points, stations, None, [ix[0] for ix in stations.values()]
 
 
-def _hinge_fits(
-    wings: dict[str, WingConfig], own: dict[str, np.ndarray], symmetry: bool
+def _pair_hinges(
+    present: list[str], wings: dict[str, WingConfig], own: dict[str, np.ndarray], symmetry: bool
 ) -> dict[str, HingeFit]:
-    """wing → HingeFit in the wing's own (mirrored, for right wings) coordinates.
+    """wing → HingeFit for the wings of one pair, in their own (mirrored, for right wings)
+    coordinates.
 
-    own : wing → (F, K, 3) markers, right wings already mirrored. With ``symmetry`` a pair
-    with both wings present is fitted as one: the left markers and the mirrored right ones
+    own : wing → (F, K, 3) markers, right wings already mirrored. With ``symmetry`` and both
+    wings present the pair is fitted as one: the left markers and the mirrored right ones
     share one centre (each marker keeps its own radius), so both hinges are that centre,
     mirror images of each other about the body x–z plane.
     """
-    fits: dict[str, HingeFit] = {}
-    for members in PAIRS.values():
-        present = [w for w in members if w in wings]
-        if symmetry and len(present) == 2:
-            K = own[present[0]].shape[1]
-            anchor = _layout(wings[present[0]])[3]
-            joint = fit_hinge(
-                np.concatenate([own[w] for w in present], axis=1),
-                anchor=[*anchor, *(K + a for a in _layout(wings[present[1]])[3])],
-            )
-            fits |= dict.fromkeys(present, joint)
-            continue
-        for w in present:
-            fits[w] = fit_hinge(own[w], anchor=_layout(wings[w])[3])
-    return fits
+    if symmetry and len(present) == 2:
+        K = own[present[0]].shape[1]
+        anchor = _layout(wings[present[0]])[3]
+        joint = fit_hinge(
+            np.concatenate([own[w] for w in present], axis=1),
+            anchor=[*anchor, *(K + a for a in _layout(wings[present[1]])[3])],
+        )
+        return dict.fromkeys(present, joint)
+    return {w: fit_hinge(own[w], anchor=_layout(wings[w])[3]) for w in present}
+
+
+def _hinge_note(name: str, fit: HingeFit) -> str | None:
+    if not fit:
+        return f"{name}: no hinge fit ({fit.reason}) → NaN"
+    if fit.planar:
+        axis = mirror(fit.weak_axis) if name[0] == "R" else fit.weak_axis
+        return (
+            f"{name}: wing motion too planar to fix the hinge along the stroke axis "
+            f"(spread {fit.spread:.3f} < {MIN_SPREAD}, weak axis "
+            f"{np.round(axis, 3).tolist()} in body coordinates); along that axis the "
+            "hinge is placed where the leading-edge line meets it"
+        )
+    return None
+
+
+def _pair(
+    present: list[str], wings: dict[str, WingConfig], own: dict[str, np.ndarray], symmetry: bool
+) -> tuple[dict[str, HingeFit], StrokePlaneFit, dict, dict]:
+    """One pair's hinges, stroke plane, first wing frames and angles (see compute_wings)."""
+    hinges = _pair_hinges(present, wings, own, symmetry)
+    frames: dict[str, dict[str, np.ndarray]] = {}
+    for name in present:
+        _, stations, span, _ = _layout(wings[name])
+        frames[name] = wing_frames(
+            own[name],
+            hinges[name].centre,
+            stations=stations or None,
+            span=span if not stations else None,
+        )
+    plane = fit_stroke_plane(np.concatenate([R for w in present for R in frames[w].values()]))
+    angles = {
+        w: {
+            st: np.degrees(unwrap(wing_angles(R, plane.gamma, plane.beta, plane.eta)))
+            for st, R in frames[w].items()
+        }
+        for w in present
+    }
+    return hinges, plane, frames, angles
 
 
 def compute_wings(
@@ -100,46 +135,34 @@ def compute_wings(
     wings : the trial's wings (name → WingConfig); markers : name → (F, K, 3) the wing's
     markers in the real body frame, in ``_layout`` order. hinge_symmetry : fit each pair's
     hinges as one, mirrored about the body x–z plane (``[wings] hinge_symmetry``). Returns
-    the result and warnings.
+    the result and warnings. The pairs are independent and are computed in threads (numpy
+    releases the GIL in their array work).
     """
-    warnings: list[str] = []
-    frames: dict[str, dict[str, np.ndarray]] = {}
     own = {n: markers[n] if n[0] == "L" else mirror(markers[n]) for n in wings}
-    hinges = _hinge_fits(wings, own, hinge_symmetry)
-    for name, wing in wings.items():
-        _, stations, span, _ = _layout(wing)
-        m = own[name]
-        fit = hinges[name]
-        if not fit:
-            warnings.append(f"{name}: no hinge fit ({fit.reason}) → NaN")
-        elif fit.planar:
-            axis = mirror(fit.weak_axis) if name[0] == "R" else fit.weak_axis
-            warnings.append(
-                f"{name}: wing motion too planar to fix the hinge along the stroke axis "
-                f"(spread {fit.spread:.3f} < {MIN_SPREAD}, weak axis "
-                f"{np.round(axis, 3).tolist()} in body coordinates); along that axis the "
-                "hinge is placed where the leading-edge line meets it"
-            )
-        frames[name] = wing_frames(
-            m, fit.centre, stations=stations or None, span=span if not stations else None
+    pairs = {
+        pair: present
+        for pair, members in PAIRS.items()
+        if (present := [w for w in members if w in wings])
+    }
+    done = dict(
+        zip(
+            pairs,
+            thread_map(
+                lambda present: _pair(present, wings, own, hinge_symmetry), list(pairs.values())
+            ),
+            strict=True,
         )
-
-    planes: dict[str, StrokePlaneFit] = {}
-    angles: dict[str, dict[str, np.ndarray]] = {}
-    for pair, members in PAIRS.items():
-        present = [w for w in members if w in wings]
-        if not present:
-            continue
-        stack = np.concatenate([R for w in present for R in frames[w].values()])
-        plane = fit_stroke_plane(stack)
-        planes[pair] = plane
-        if not plane:
-            warnings.append(f"{pair} stroke plane: no fit ({plane.reason}) → NaN")
-        for w in present:
-            angles[w] = {
-                st: np.degrees(unwrap(wing_angles(R, plane.gamma, plane.beta, plane.eta)))
-                for st, R in frames[w].items()
-            }
+    )
+    # Every per-wing result in the order of ``wings`` (the order of the tables' rows).
+    of = {w: d for d in done.values() for w in d[0]}
+    hinges = {w: of[w][0][w] for w in wings}
+    frames = {w: of[w][2][w] for w in wings}
+    angles = {w: of[w][3][w] for w in wings}
+    planes = {pair: d[1] for pair, d in done.items()}
+    warnings = [note for w in wings if (note := _hinge_note(w, hinges[w]))]
+    warnings += [
+        f"{p} stroke plane: no fit ({pl.reason}) → NaN" for p, pl in planes.items() if not pl
+    ]
     return WingsResult(hinges, planes, frames, angles), warnings
 
 

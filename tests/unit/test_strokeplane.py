@@ -8,6 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from dfpipe.pipeline.euler import wing_angles_to_matrix
 from dfpipe.pipeline.strokeplane import (
+    _w_derivatives,
     canonical,
     deviations,
     fit_stroke_plane,
@@ -140,3 +141,46 @@ def test_initial_guess_alone():
 def test_bad_shape_raises():
     with pytest.raises(ValueError, match=r"shape \(N, 3, 3\)"):
         fit_stroke_plane(np.zeros((5, 3)))
+
+
+def test_newton_hessian_is_the_cost_curvature():
+    # The exact Hessian of ½Σθw² (Newton's steps) against central differences of the
+    # exact gradient Jᵀr.
+    R = _first_frames(D(-8.0), D(52.0), D(4.0), *_flap(dev_amp=D(6.0)))
+    U = np.concatenate([R[:, :, 0], R[:, :, 1]], axis=1)
+
+    def terms(p):
+        W, W2 = _w_derivatives(p)
+        P = U @ W
+        s = P[:, 0]
+        k = 1.0 / np.sqrt(1.0 - s**2)
+        r, Dv = np.arcsin(s), P[:, 1:]
+        J = k[:, None] * Dv
+        H = J.T @ J + W2 @ (U.T @ (r * k)) + Dv.T @ (Dv * (r * k**3 * s)[:, None])
+        return J.T @ r, H
+
+    p = np.array([0.2, 0.7, -0.3])
+    h = 1e-6
+    numeric = np.array([(terms(p + h * e)[0] - terms(p - h * e)[0]) / (2 * h) for e in np.eye(3)])
+    H = terms(p)[1]
+    np.testing.assert_allclose(H, H.T, atol=1e-12 * np.abs(H).max())
+    np.testing.assert_allclose(numeric, H, atol=1e-8 * np.abs(H).max())
+
+
+def test_fit_end_point_is_the_minimum_to_rounding():
+    # The cost is flat along one direction, where a tolerance-stopped fit ends wherever
+    # rounding stops it; with Newton's steps a 1e-14 change of the input moves the result
+    # by rounding only (the generator's truth planes, compared across machines, rely on it).
+    R = _first_frames(D(-8.0), D(52.0), D(4.0), *_flap(n=4000, dev_amp=D(6.0)))
+    ref = fit_stroke_plane(R)
+    # at the end point the gradient Jᵀr vanishes to rounding
+    U = np.concatenate([R[:, :, 0], R[:, :, 1]], axis=1)
+    P = U @ _w_derivatives(np.array([ref.gamma, ref.beta, ref.eta]))[0]
+    J = P[:, 1:] / np.sqrt(1.0 - P[:, :1] ** 2)
+    r = np.arcsin(P[:, 0])
+    assert np.linalg.norm(J.T @ r) < 1e-13 * np.linalg.norm(J) * np.linalg.norm(r)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        fit = fit_stroke_plane(R * (1 + 1e-14 * rng.normal(size=R.shape)))
+        moved = np.abs(np.subtract((fit.gamma, fit.beta, fit.eta), (ref.gamma, ref.beta, ref.eta)))
+        assert moved.max() < 1e-12

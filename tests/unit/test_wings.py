@@ -10,6 +10,7 @@ from dfpipe.pipeline.euler import wing_angles_to_matrix
 from dfpipe.pipeline.strokeplane import stroke_frame
 from dfpipe.pipeline.wings import (
     MIRROR,
+    _top_eigenvectors,
     first_wing_frame,
     lab_to_body,
     line_directions,
@@ -233,3 +234,27 @@ def test_line_directions_equal_the_svd_line_on_noisy_points():
             continue
         ref = np.linalg.svd(p - p.mean(axis=0))[2][0]
         assert abs(abs(ref @ v[f]) - 1) < 1e-12
+
+
+def test_top_eigenvectors_equal_eigh_on_lines_and_on_shapeless_scatters():
+    # Power iterations where they converge, eigh where they do not (points not on a line,
+    # λ1 ≈ λ2): either way the result is eigh's top eigenvector to rounding.
+    rng = np.random.default_rng(21)
+    line = rng.normal(size=(300, 1, 3)) * rng.uniform(-10, 10, (300, 4, 1))
+    line += rng.normal(0, 0.05, line.shape)
+    blob = rng.normal(size=(300, 4, 3))  # no preferred direction
+    flat = blob * np.array([1.0, 1.0, 0.0])  # λ1 ≈ λ2 > λ3 = 0
+    for X in (line, blob, flat):
+        X = X - X.mean(axis=1, keepdims=True)
+        S = np.einsum("fni,fnj->fij", X, X)
+        lam, vec = np.linalg.eigh(S)
+        v = _top_eigenvectors(S)
+        np.testing.assert_allclose(np.linalg.norm(v, axis=1), 1.0, atol=1e-12)
+        # Sv = λ1 v to eigh's own accuracy (also where λ1 ≈ λ2, where v itself is ill-posed)
+        Sv = np.einsum("fij,fj->fi", S, v)
+        np.testing.assert_allclose(Sv, lam[:, -1:] * v, atol=1e-10 * lam[:, -1:].max())
+        gap = (lam[:, -1] - lam[:, -2]) / lam[:, -1]
+        sharp = gap > 1e-3
+        assert np.abs(np.abs(np.einsum("fi,fi->f", v, vec[:, :, -1]))[sharp] - 1).max() < 1e-9
+    zero = _top_eigenvectors(np.zeros((2, 3, 3)))
+    assert np.isfinite(zero).all()
