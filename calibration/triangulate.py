@@ -379,7 +379,7 @@ def triangulate(
             # under) AUTO_K² can hold an outlier (a few per cent of clean points).
             z = d / np.fmax(np.nan_to_num(sigma), 1e-9)  # one (N, C) temporary, in place
             z[~(w > 0)] = 0.0
-            q = np.nansum(np.square(z, out=z), 1)
+            q = np.nan_to_num(np.square(z, out=z), copy=False).sum(axis=1)
             del z
             screen = np.flatnonzero(many & ~(q <= (_SCREEN * AUTO_K) ** 2))
             e_px, m = _deleted_residuals(L, clean, w, screen, np.nan_to_num(sigma))

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import errno
 import hashlib
-import io
 import json
 import math
 import os
@@ -22,6 +21,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -38,6 +38,7 @@ __all__ = [
     "read_metadata",
     "read_table",
     "read_verified",
+    "string_column",
     "write_json",
     "write_table",
 ]
@@ -123,6 +124,25 @@ def _jsonable(obj: Any) -> Any:
     return obj
 
 
+def string_column(labels: list[str | None], codes: np.ndarray, *, nullable: bool = False):
+    """``labels[codes]`` as a pandas string column, built in Arrow (no Python string per row).
+
+    codes : integer array; −1 (or a None label) is missing. The dtype is the one pandas
+    gives Python strings (``str`` on pandas 3), or with ``nullable`` the ``string`` dtype
+    (pd.NA for missing): the Parquet schema and pandas metadata are those of building the
+    column from Python strings, at a few ns per row instead of ~100.
+    """
+    import pyarrow.compute as pc
+
+    codes = np.asarray(codes)
+    idx = pa.array(codes.astype(np.int32, copy=False), mask=codes < 0)
+    values = pc.take(pa.array(labels, pa.large_string()), idx)
+    dtype = pd.StringDtype("pyarrow") if nullable else pd.Series(["s"]).dtype
+    if not isinstance(dtype, pd.StringDtype):  # pandas 2: Python strings after all
+        return values.to_numpy(zero_copy_only=False)
+    return pd.array(values, dtype=dtype)
+
+
 def write_table(
     path: str | Path,
     df: pd.DataFrame,
@@ -151,7 +171,11 @@ def write_table(
     )
     table = table.cast(schema)
     sink = pa.BufferOutputStream()
-    pq.write_table(table, sink)
+    # Dictionary-encode names and counts only: floats rarely repeat, and trying a
+    # dictionary on them first costs a fifth of the write for nothing.
+    pq.write_table(
+        table, sink, use_dictionary=[f.name for f in schema if not pa.types.is_floating(f.type)]
+    )
     del table  # the Arrow copy of df: not needed beside the file's bytes
     data = memoryview(sink.getvalue())  # no second copy of the bytes
     with atomic_write(path) as tmp:
@@ -178,9 +202,13 @@ def read_verified(path: str | Path, sha256: str, columns: list[str] | None = Non
             path, None, "changed since the manifest recorded it (another program?): run again"
         )
     try:
-        return pd.read_parquet(io.BytesIO(data), columns=columns)
+        table = pq.read_table(pa.BufferReader(data), columns=columns)
     except (OSError, pa.ArrowException) as exc:
         raise TrialError(path, None, f"not a readable Parquet file: {exc}") from exc
+    del data
+    # One block per column, handed over by Arrow (not copied into 2-D blocks): a stage that
+    # reads points3d at 100k frames holds its columns once, not twice.
+    return table.to_pandas(split_blocks=True, self_destruct=True)
 
 
 def read_table(path: str | Path, columns: list[str] | None = None) -> pd.DataFrame:

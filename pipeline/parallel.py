@@ -10,8 +10,11 @@ cores.
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import multiprocessing
 import os
+import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
@@ -24,6 +27,7 @@ __all__ = [
     "default_jobs",
     "in_thread_map",
     "process_pool",
+    "release_memory",
     "thread_map",
 ]
 
@@ -96,3 +100,28 @@ def thread_map(fn: Callable[[U], T], items: Sequence[U]) -> list[T]:
     with ThreadPoolExecutor(workers) as pool:
         futures = [pool.submit(run, x) for x in items]
     return [f.result() for f in futures]
+
+
+@functools.cache
+def _malloc_trim() -> Callable[[int], int] | None:
+    try:
+        return ctypes.CDLL("libc.so.6").malloc_trim
+    except (OSError, AttributeError):  # not glibc (macOS, Windows, musl)
+        return None
+
+
+def release_memory() -> None:
+    """Give the memory freed by the last stage back to the operating system.
+
+    Arrow's memory pool keeps the pages of freed buffers, and glibc keeps freed blocks
+    below its (adaptive, up to 32 MB) mmap threshold in its arenas, one per thread that
+    allocated: after a stage of 100,000 frames that is hundreds of MB the next stage's
+    NumPy arrays cannot use. ``release_unused`` and ``malloc_trim(0)`` return them (Dask's
+    workers trim the same way); without glibc only Arrow's pool is released.
+    """
+    arrow = sys.modules.get("pyarrow")
+    if arrow is not None:  # Arrow's own pool (mimalloc) keeps freed pages too
+        arrow.default_memory_pool().release_unused()
+    trim = _malloc_trim()
+    if trim is not None:
+        trim(0)

@@ -49,6 +49,7 @@ from .io import (
     write_table,
 )
 from .outdir import FolderLock, Staging, output_folder, recover
+from .parallel import release_memory
 from .validate import validate_trial
 
 __all__ = ["Context", "Stage", "StageResult", "Table", "run_trial", "stage_key"]
@@ -74,8 +75,9 @@ class StageResult:
     # Values the stage settled (e.g. an estimated wingbeat frequency): stored with the
     # tables' parameters and in the manifest.
     params: dict[str, Any] = field(default_factory=dict)
-    # str: written as UTF-8; bytes or a list of parts: as they are
-    texts: dict[str, str | bytes | list[bytes]] = field(default_factory=dict)
+    # str: written as UTF-8; bytes, or a list or iterator of parts: as they are (an
+    # iterator's parts are written and dropped as they come, never all held at once)
+    texts: dict[str, str | bytes | Iterable[bytes]] = field(default_factory=dict)
 
 
 @dataclass
@@ -519,6 +521,7 @@ def _transaction(
         else:
             log(f"{stage.name}: running")
             entry.update(_run_stage(stage, config, out_dir, staging, sources, params, log))
+            release_memory()
         entries[stage.name] = entry
         changed = old is None or old.get("key") != key
         if entry["status"] in ("run", "skipped") and changed:

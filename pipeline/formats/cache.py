@@ -23,7 +23,7 @@ import numpy as np
 
 from ..parallel import thread_map
 
-__all__ = ["MAX_ENTRIES", "memo", "memo_all", "parse_once"]
+__all__ = ["MAX_ENTRIES", "memo", "memo_all", "parse_once", "release"]
 
 MAX_ENTRIES = 32
 """Parsed files kept at most (a trial names about ten; a DeepLabCut trial one per camera)."""
@@ -92,6 +92,22 @@ def memo(kind: str, path: Path, params: Hashable, read: Callable[[], T]) -> T:
     while len(store) > MAX_ENTRIES:
         store.popitem(last=False)
     return value
+
+
+def release(paths: Sequence[Path]) -> None:
+    """Drop the parses of these files (by any reader) from the memo: for the last reader of
+    a large file (the tracks, after triangulation), so that later stages do not hold it."""
+    store = _store()
+    if store is None:
+        return
+    names = set()
+    for p in paths:
+        try:
+            names.add(str(Path(p).resolve()))
+        except OSError:
+            continue
+    for key in [k for k in store if k[1] in names]:
+        del store[key]
 
 
 def memo_all(kind: str, paths: Sequence[Path], read: Callable[[Path], T]) -> list[T]:

@@ -7,6 +7,7 @@ triangulation, and its rows carry ``n_cams = 0`` and ``residual_px = NaN``.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -16,8 +17,10 @@ from dfpipe.calibration.triangulate import AUTO, AUTO_FLOOR_PX, AUTO_K
 
 from ..config import TrialConfig
 from ..formats import read_tracks, source, track_files
+from ..formats.cache import release
 from ..formats.dltdv import read_xypts, read_xyz
-from ..parallel import thread_map
+from ..io import string_column
+from ..parallel import default_jobs, thread_map
 from ..runner import Context, Stage, StageResult, Table
 from .calibration import load_rig
 
@@ -43,7 +46,7 @@ def long_table(cfg: TrialConfig, xyz: np.ndarray, file_names: tuple[str, ...]) -
             "frame": (cfg.first_frame + k).astype("int64"),
             "time_s": k / cfg.fps,
             "point": np.tile(np.arange(1, P + 1), F).astype("int64"),
-            "name": np.tile(np.array(names, dtype=object), F),
+            "name": string_column(names, np.tile(np.arange(P), F)),
             "x": xyz[..., 0].ravel(),
             "y": xyz[..., 1].ravel(),
             "z": xyz[..., 2].ravel(),
@@ -76,14 +79,14 @@ def _gap_warnings(ctx: Context, seen: np.ndarray, names: list[str], limit: int =
         ctx.warn(f"… and {count - limit} more markers with gaps")
 
 
-def dltdv_texts(xyz: np.ndarray, residual_px: np.ndarray) -> dict[str, list[bytes]]:
+def dltdv_texts(xyz: np.ndarray, residual_px: np.ndarray) -> dict[str, Iterator[bytes]]:
     """DLTdv 8's xyzpts.csv and xyzres.csv of (F, P, 3) points and (F, P) residuals.
 
     Headers ``pt1_X,pt1_Y,pt1_Z,…`` and ``pt1_dltres,…`` in point order, one row per frame,
     ``NaN`` where missing (as DLTdv writes); floats in their shortest round-trip form
-    (pyarrow's CSV writer: ``100`` for 100.0, ``1e-05`` as ``0.00001``). Blocks of rows
-    are formatted in threads (the writer releases the GIL) and kept as parts, never joined:
-    100,000 frames × 39 points are 220 MB of text.
+    (pyarrow's CSV writer: ``100`` for 100.0, ``1e-05`` as ``0.00001``). Each file is an
+    iterator of its parts, formatted as they are consumed (100,000 frames × 39 points are
+    220 MB of text: the runner writes each part and drops it, so that never sits in memory).
     """
     F, P, _ = xyz.shape
     return {
@@ -96,8 +99,12 @@ def dltdv_texts(xyz: np.ndarray, residual_px: np.ndarray) -> dict[str, list[byte
     }
 
 
-def _csv_bytes(values: np.ndarray, names: list[str], block: int = 16_384) -> list[bytes]:
-    """(R, K) floats → the parts of a CSV file with header ``names``, NaN as ``NaN``."""
+def _csv_bytes(values: np.ndarray, names: list[str], block: int = 16_384) -> Iterator[bytes]:
+    """(R, K) floats → the parts of a CSV file with header ``names``, NaN as ``NaN``.
+
+    Blocks of rows are formatted one per core at a time, in threads (pyarrow's writer
+    releases the GIL), and yielded in order.
+    """
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
@@ -115,7 +122,10 @@ def _csv_bytes(values: np.ndarray, names: list[str], block: int = 16_384) -> lis
         pacsv.write_csv(table, out, opts)
         return out.getvalue().to_pybytes()
 
-    return thread_map(text, range(0, max(len(values), 1), block))
+    starts = range(0, max(len(values), 1), block)
+    step = default_jobs()
+    for i in range(0, len(starts), step):
+        yield from thread_map(text, starts[i : i + step])
 
 
 def lab_points(ctx: Context, path: Path, is_3d: bool) -> tuple[np.ndarray, tuple[str, ...]]:
@@ -141,7 +151,7 @@ def compute(ctx: Context) -> StageResult:
         df = long_table(cfg, pts.data, pts.names)
         df["residual_px"] = np.nan
         df["n_cams"] = np.zeros(len(df), dtype="int64")
-        df["dropped_cam"] = pd.array([None] * len(df), dtype="string")
+        df["dropped_cam"] = string_column([], np.full(len(df), -1), nullable=True)
         summary = {"source": "3D track file", "frames": pts.n_frames, "points": pts.n_points}
         units = {**UNITS_2D, **dict.fromkeys("xyz", cfg.units)}
         texts = dltdv_texts(pts.data, np.full(pts.data.shape[:2], np.nan))
@@ -150,19 +160,19 @@ def compute(ctx: Context) -> StageResult:
     rig = load_rig(ctx)
     pts = read_tracks(cfg)
     tri = rig.triangulate(pts.data, outlier_px=cfg.outlier_px, time_axis=0)  # rows: frames
-    df = long_table(cfg, tri.xyz, pts.names)
+    names_in_file, n_frames, n_points = pts.names, pts.n_frames, pts.n_points
+    del pts  # no later stage reads the tracks: their memory goes before the tables are built
+    release(track_files(cfg))
+    df = long_table(cfg, tri.xyz, names_in_file)
     df["residual_px"] = tri.residual_px.ravel()
     df["n_cams"] = tri.n_cams.ravel().astype("int64")
     dropped = tri.dropped.ravel()
-    cam_names = np.array([*cfg.cameras.names, None], dtype=object)
     # A string column even when no camera was dropped (all null), so that the schema of
     # points3d.parquet does not depend on the data.
-    df["dropped_cam"] = pd.array(
-        cam_names[np.where(dropped >= 0, dropped, len(cam_names) - 1)], dtype="string"
-    )
+    df["dropped_cam"] = string_column(list(cfg.cameras.names), dropped, nullable=True)
 
     named = cfg.marker_names()
-    names = [named.get(p + 1, pts.names[p]) for p in range(pts.n_points)]
+    names = [named.get(p + 1, names_in_file[p]) for p in range(n_points)]
     _gap_warnings(ctx, np.isfinite(tri.xyz).all(axis=-1), names)
     per_cam = np.bincount(dropped[dropped >= 0], minlength=cfg.cameras.n)
     if tri.n_dropped:
@@ -170,8 +180,8 @@ def compute(ctx: Context) -> StageResult:
     valid = np.isfinite(tri.residual_px)
     ok3d = np.isfinite(tri.xyz).all(axis=-1)
     summary = {
-        "frames": pts.n_frames,
-        "points": pts.n_points,
+        "frames": n_frames,
+        "points": n_points,
         "triangulated": int(np.count_nonzero(ok3d)),
         "not_triangulated": int(np.count_nonzero(~ok3d)),
         "outlier_drops": tri.n_dropped,

@@ -24,6 +24,7 @@ import pandas as pd
 
 from ..config import STATIONS, WINGS, TrialConfig, WingConfig
 from ..hinge import MIN_SPREAD, HingeFit, fit_hinge
+from ..io import string_column
 from ..parallel import thread_map
 from ..runner import Context, Stage, StageResult, Table
 from ..smoothing import lowess, window_samples
@@ -166,16 +167,16 @@ def compute_wings(
     return WingsResult(hinges, planes, frames, angles), warnings
 
 
-def _marker_array(pts: pd.DataFrame, frames: np.ndarray, points: list[int]) -> np.ndarray:
-    """points3d rows → (F, len(points), 3) lab positions at ``frames``, NaN where absent."""
-    out = np.full((len(frames), len(points), 3), np.nan)
-    col = {p: i for i, p in enumerate(points)}
-    sub = pts[pts["point"].isin(points)]
-    fr = sub["frame"].to_numpy()
+def _lab_points(pts: pd.DataFrame, frames: np.ndarray, points: list[int]) -> np.ndarray:
+    """points3d rows → (F, max point + 1, 3) lab positions at ``frames`` indexed by point
+    number, NaN where absent (every wing's markers from one pass over the rows)."""
+    fr = pts["frame"].to_numpy()
+    pt = pts["point"].to_numpy()
     fi = np.searchsorted(frames, fr)
-    inside = (fi < len(frames)) & (frames[np.minimum(fi, len(frames) - 1)] == fr)
-    ki = sub["point"].map(col).to_numpy()
-    out[fi[inside], ki[inside]] = sub[["x", "y", "z"]].to_numpy()[inside]
+    inside = (pt >= 0) & (fi < len(frames)) & (frames[np.minimum(fi, len(frames) - 1)] == fr)
+    out = np.full((len(frames), max(int(pt.max(initial=0)), *points, 0) + 1, 3), np.nan)
+    for a, axis in enumerate("xyz"):
+        out[fi[inside], pt[inside], a] = pts[axis].to_numpy()[inside]
     return out
 
 
@@ -238,22 +239,24 @@ def _plane_table(res: WingsResult) -> pd.DataFrame:
 def _wing_table(
     frames: np.ndarray, time_s: np.ndarray, series: list, deg: np.ndarray, rates: np.ndarray
 ) -> pd.DataFrame:
-    """frame × wing × station rows, frame-major, wings in LF, RF, LH, RH order."""
-    parts = []
-    for j, (w, st) in enumerate(series):
-        cols = {f"{n}_deg": deg[:, j, i] for i, n in enumerate(ANGLES)}
-        cols |= {f"{n}_rate": rates[:, j, i] for i, n in enumerate(ANGLES)}
-        parts.append(
-            pd.DataFrame({"frame": frames, "time_s": time_s, "wing": w, "station": st, **cols})
-        )
+    """frame × wing × station rows, frame-major, wings in LF, RF, LH, RH order (stations in
+    the order of ``series`` within a wing). frames ascending; deg, rates (F, S, 3)."""
     order = {w: i for i, w in enumerate(WINGS)}
-    return (
-        pd.concat(parts, ignore_index=True)
-        .sort_values(
-            ["frame", "wing"], key=lambda c: c.map(order) if c.name == "wing" else c, kind="stable"
-        )
-        .reset_index(drop=True)
-    )
+    perm = sorted(range(len(series)), key=lambda j: order[series[j][0]])  # stable
+    F, S = len(frames), len(perm)
+    wings = list(dict.fromkeys(series[j][0] for j in perm))
+    stations = list(dict.fromkeys(series[j][1] for j in perm))
+    cols = {
+        "frame": np.repeat(frames, S),
+        "time_s": np.repeat(time_s, S),
+        "wing": string_column(wings, np.tile([wings.index(series[j][0]) for j in perm], F)),
+        "station": string_column(
+            stations, np.tile([stations.index(series[j][1]) for j in perm], F)
+        ),
+    }
+    cols |= {f"{n}_deg": deg[:, perm, i].ravel() for i, n in enumerate(ANGLES)}
+    cols |= {f"{n}_rate": rates[:, perm, i].ravel() for i, n in enumerate(ANGLES)}
+    return pd.DataFrame(cols)
 
 
 def compute(ctx: Context) -> StageResult:
@@ -270,10 +273,12 @@ def compute(ctx: Context) -> StageResult:
             "origin, so hinges and wing angles are NaN; give the hangs or com_in_yframe"
         )
 
+    lab = _lab_points(pts, frames, [p for w in cfg.wings.values() for p in _layout(w)[0]])
+    del pts
     markers = {
-        name: lab_to_body(_marker_array(pts, frames, _layout(wing)[0]), com, R_LB)
-        for name, wing in cfg.wings.items()
+        name: lab_to_body(lab[:, _layout(wing)[0]], com, R_LB) for name, wing in cfg.wings.items()
     }
+    del lab
     res, notes = compute_wings(dict(cfg.wings), markers, hinge_symmetry=cfg.hinge_symmetry)
     for n in notes:
         ctx.warn(n)

@@ -47,3 +47,31 @@ def test_a_changed_file_is_read_again_within_a_run(tmp_path):
         pointfiles.write_xypts(tmp_path / "tracks_xypts.csv", np.zeros((6, 2, 3, 2)) + 5.0)
         b = read_tracks(cfg)
     assert a.n_frames == 4 and b.n_frames == 6  # the size changed: a new key
+
+
+def test_triangulation_releases_the_tracks_from_the_memo(tmp_path, monkeypatch):
+    # The tracks' parse is shared by validation and triangulation, then dropped: the later
+    # stages of a run do not hold the largest input (hundreds of MB at 100k frames).
+    write_dlt_trial(tmp_path, n_frames=10, n_points=3)
+    cfg = load_trial(tmp_path)
+    held = []
+    real = cache.release
+
+    def spy(paths):
+        real(paths)
+        held.append({k[1] for k in cache._store()})
+
+    monkeypatch.setattr("dfpipe.pipeline.stages.triangulation.release", spy)
+    run_trial(cfg, REGISTRY, log=lambda m: None)
+    tracks = str((tmp_path / "tracks_xypts.csv").resolve())
+    assert len(held) == 1 and tracks not in held[0]
+
+
+def test_release_outside_a_run_and_of_unknown_files_is_harmless(tmp_path):
+    cache.release([tmp_path / "nothing.csv"])
+    with cache.parse_once():
+        value = cache.memo("x", tmp_path, None, lambda: np.zeros(2))
+        cache.release([tmp_path / "other"])
+        assert cache.memo("x", tmp_path, None, lambda: np.ones(2))[0] == value[0] == 0
+        cache.release([tmp_path])
+        assert cache.memo("x", tmp_path, None, lambda: np.ones(2))[0] == 1
