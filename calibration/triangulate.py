@@ -119,7 +119,9 @@ def _residual(d: np.ndarray, w: np.ndarray) -> np.ndarray:
     camera's distance is not finite (no point: nothing to measure, not a perfect fit)."""
     n = w.sum(axis=-1)
     used = w > 0
-    ss = np.sum(np.where(used, d, 0.0) ** 2, axis=-1)
+    sq = np.where(used, d, 0.0)
+    ss = np.square(sq, out=sq).sum(axis=-1)
+    del sq
     bad = np.any(used & ~np.isfinite(d), axis=-1)
     with np.errstate(divide="ignore", invalid="ignore"):
         return np.where((n >= 2) & ~bad, np.sqrt(ss / (2 * n - 3)), np.nan)
@@ -168,7 +170,7 @@ def _quad(ga: list, s: np.ndarray, gb: list) -> np.ndarray:
 
 
 def _deleted_residuals(
-    L: np.ndarray, clean: np.ndarray, w: np.ndarray, rows: np.ndarray, sigma: np.ndarray
+    L: np.ndarray, clean: np.ndarray | _Cleaned, w: np.ndarray, rows: np.ndarray, sigma: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """Deleted residuals of the points ``rows``: |e| (R, C) px and m (R, C), the
     Mahalanobis length of e under pixel noise sigma (C,); NaN where a camera misses the
@@ -223,7 +225,9 @@ def _deleted_residuals(
     return e_px, m
 
 
-def pixel_noise(L: np.ndarray, clean: np.ndarray, w: np.ndarray, iterations: int = 4) -> np.ndarray:
+def pixel_noise(
+    L: np.ndarray, clean: np.ndarray | _Cleaned, w: np.ndarray, iterations: int = 4
+) -> np.ndarray:
     """Robust per-camera pixel noise σ_c (C,) px from the points seen by ≥ 3 cameras.
 
     Fixed point of σ_c ← σ_c · sqrt(median m_c² / median χ²(2)) on up to
@@ -247,7 +251,7 @@ def pixel_noise(L: np.ndarray, clean: np.ndarray, w: np.ndarray, iterations: int
 
 def _drop_one(
     L: np.ndarray,
-    clean: np.ndarray,
+    clean: np.ndarray | _Cleaned,
     w: np.ndarray,
     rows: np.ndarray,
     candidates: np.ndarray,
@@ -265,11 +269,12 @@ def _drop_one(
     res = np.full((rows.size, C), np.inf)
     Xs = np.full((rows.size, C, 3), np.nan)
     ds = np.full((rows.size, C, C), np.nan)
+    uv = clean[rows]
     for c in range(C):
         wc = w[rows].copy()
         wc[:, c] = 0.0
-        Xs[:, c] = _solve(L, clean[rows], wc)
-        ds[:, c] = np.where(wc > 0, reprojection_distance(L, Xs[:, c], clean[rows]), np.nan)
+        Xs[:, c] = _solve(L, uv, wc)
+        ds[:, c] = np.where(wc > 0, reprojection_distance(L, Xs[:, c], uv), np.nan)
         rc = _residual(ds[:, c] / thr, wc)
         res[:, c] = np.where(candidates[:, c] & np.isfinite(rc), rc, np.inf)
     best = np.argmin(res, axis=1)
@@ -304,19 +309,32 @@ def _time_reference(X: np.ndarray, lead: tuple[int, ...], rows: np.ndarray) -> n
         return np.where(n[:, None] > 0, acc / n[:, None], np.nan)
 
 
-def _solve_all(L: np.ndarray, clean: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+class _Cleaned:
+    """uv (N, C, 2) with unseen views (w = 0) zeroed, made row by row as indexed: the
+    solves need finite numbers, and a zeroed copy of every view would double the input's
+    memory (190 MB at 100k frames × 39 markers × 3 cameras)."""
+
+    def __init__(self, uv: np.ndarray, w: np.ndarray) -> None:
+        self.uv, self.w = uv, w
+
+    def __getitem__(self, rows) -> np.ndarray:
+        return np.where(self.w[rows][..., None] > 0, self.uv[rows], 0.0)
+
+
+def _solve_all(L: np.ndarray, clean: _Cleaned, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """All-camera points (N, 3) and reprojection distances (N, C), NaN where unseen.
 
     Points are independent: blocks of ``_BLOCK`` keep every temporary in cache (in one
     piece, 3.9 million points took 1.8x the time per point of blocks).
     """
-    N = clean.shape[0]
+    N = w.shape[0]
     X = np.empty((N, 3))
     d = np.empty((N, L.shape[0]))
     for a in range(0, N, _BLOCK):
         b = min(a + _BLOCK, N)
-        X[a:b] = _solve(L, clean[a:b], w[a:b])
-        d[a:b] = np.where(w[a:b] > 0, reprojection_distance(L, X[a:b], clean[a:b]), np.nan)
+        uv = clean[a:b]
+        X[a:b] = _solve(L, uv, w[a:b])
+        d[a:b] = np.where(w[a:b] > 0, reprojection_distance(L, X[a:b], uv), np.nan)
     return X, d
 
 
@@ -365,7 +383,7 @@ def triangulate(
     lead = uv.shape[:-2]
     flat = uv.reshape(-1, C, 2)
     w = np.isfinite(flat).all(axis=-1).astype(float)
-    clean = np.where(w[..., None] > 0, flat, 0.0)
+    clean = _Cleaned(flat, w)
     X, d = _solve_all(L, clean, w)
     dropped = np.full(flat.shape[0], -1)
 

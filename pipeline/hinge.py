@@ -198,10 +198,12 @@ def fit_hinge(
 
     def fun_jac(c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Residuals |m − c| − r_k (N,) and their Jacobian −(u − ū_k) (N, 3)."""
-        diff = pts - c
-        dist = np.sqrt(np.einsum("ni,ni->n", diff, diff))[:, None]
-        u = diff / dist
-        return (dist - per_marker_mean(dist))[:, 0], per_marker_mean(u) - u
+        u = pts - c
+        dist = np.sqrt(np.einsum("ni,ni->n", u, u))[:, None]
+        u /= dist
+        J = per_marker_mean(u)
+        J -= u
+        return (dist - per_marker_mean(dist))[:, 0], J
 
     def solve(c0: np.ndarray, basis: np.ndarray) -> np.ndarray:
         """Least squares over c = c⊥ + basis · x, from c0 (basis (3, d) orthonormal).
@@ -214,9 +216,11 @@ def fit_hinge(
         x0 = basis.T @ c0
         fixed = c0 - basis @ x0
 
+        whole = np.array_equal(basis, np.eye(3))
+
         def reduced(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             r, J = fun_jac(fixed + basis @ x)
-            return r, J @ basis
+            return r, J if whole else J @ basis
 
         sol = fit_compressed(reduced, x0, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12)
         return fixed + basis @ sol.x

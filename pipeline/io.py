@@ -153,8 +153,8 @@ def write_table(
     extra: Mapping[str, Any] | None = None,
 ) -> str:
     """Write ``df`` as Parquet with units and parameters in the schema metadata → the
-    sha256 of the bytes written (hashed in memory, not re-read from disk, where another
-    process could have replaced the file in between)."""
+    sha256 of the bytes written (hashed as they are written, not re-read from disk, where
+    another process could have replaced the file in between)."""
     table = pa.Table.from_pandas(df, preserve_index=False)
     fields = [
         f.with_metadata({"unit": units[f.name]}) if f.name in units else f for f in table.schema
@@ -170,17 +170,39 @@ def write_table(
         fields, metadata={**(table.schema.metadata or {}), b"dfpipe": json.dumps(meta).encode()}
     )
     table = table.cast(schema)
-    sink = pa.BufferOutputStream()
-    # Dictionary-encode names and counts only: floats rarely repeat, and trying a
-    # dictionary on them first costs a fifth of the write for nothing.
-    pq.write_table(
-        table, sink, use_dictionary=[f.name for f in schema if not pa.types.is_floating(f.type)]
-    )
-    del table  # the Arrow copy of df: not needed beside the file's bytes
-    data = memoryview(sink.getvalue())  # no second copy of the bytes
-    with atomic_write(path) as tmp:
-        tmp.write_bytes(data)
-    return hashlib.sha256(data).hexdigest()
+    digest = hashlib.sha256()
+    with atomic_write(path) as tmp, open(tmp, "wb") as fh:
+        # Streamed into the file and hashed on the way (never the whole file in memory).
+        sink = pa.PythonFile(_Hashed(fh, digest), mode="w")
+        # Dictionary-encode names and counts only: floats rarely repeat, and trying a
+        # dictionary on them first costs a fifth of the write for nothing.
+        pq.write_table(
+            table,
+            sink,
+            use_dictionary=[f.name for f in schema if not pa.types.is_floating(f.type)],
+        )
+        sink.close()
+    return digest.hexdigest()
+
+
+class _Hashed:
+    """A binary file that also feeds what is written to a hash."""
+
+    def __init__(self, fh: Any, digest: Any) -> None:
+        self._fh, self._digest, self.closed = fh, digest, False
+
+    def write(self, data: bytes) -> int:
+        self._digest.update(data)
+        return self._fh.write(data)
+
+    def tell(self) -> int:
+        return self._fh.tell()
+
+    def flush(self) -> None:
+        self._fh.flush()
+
+    def close(self) -> None:
+        self.closed = True  # the file itself is closed by its owner
 
 
 def read_verified(path: str | Path, sha256: str, columns: list[str] | None = None) -> pd.DataFrame:

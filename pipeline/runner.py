@@ -93,24 +93,31 @@ class Context:
     sources: Mapping[str, tuple[Path, str]] | None = None
     _cache: dict[tuple[str, tuple[str, ...] | None], pd.DataFrame] = field(default_factory=dict)
 
-    def table(self, name: str, columns: Iterable[str] | None = None) -> pd.DataFrame:
+    def table(
+        self, name: str, columns: Iterable[str] | None = None, *, keep: bool = True
+    ) -> pd.DataFrame:
         """An upstream stage's output table (read once, then cached). In a run it is parsed
         from bytes checked against the hash recorded when it was written or reused, so it
         is the table the manifest names, never one another process put there since.
 
         columns : only these (a stage that needs the numbers of points3d need not hold its
-        millions of marker names).
+        millions of marker names). keep : False for a large table read once (not cached:
+        its memory goes when the stage drops it).
         """
         key = (name, None if columns is None else tuple(columns))
+        if not keep and key not in self._cache:
+            return self._read(name, key)
         if key not in self._cache:
-            cols = None if key[1] is None else list(key[1])
-            if self.sources is None:
-                self._cache[key] = read_table(self.out_dir / name, columns=cols)
-            elif name not in self.sources:
-                raise TrialError(self.out_dir / name, None, "not written by an upstream stage")
-            else:
-                self._cache[key] = read_verified(*self.sources[name], columns=cols)
+            self._cache[key] = self._read(name, key)
         return self._cache[key]
+
+    def _read(self, name: str, key: tuple[str, tuple[str, ...] | None]) -> pd.DataFrame:
+        cols = None if key[1] is None else list(key[1])
+        if self.sources is None:
+            return read_table(self.out_dir / name, columns=cols)
+        if name not in self.sources:
+            raise TrialError(self.out_dir / name, None, "not written by an upstream stage")
+        return read_verified(*self.sources[name], columns=cols)
 
     def warn(self, msg: str) -> None:
         self.warnings.append(msg)
@@ -401,6 +408,7 @@ def _run_trial(
     for note in validate_trial(config):
         if note.startswith("note:"):  # advice; the inventory is for `dfpipe validate`
             log(note)
+    release_memory()  # the parsers' scratch (the parses themselves stay in the memo)
     hashes = {config.rel(p): file_sha256(p) for p in config.input_files() if p.exists()}
     made = not out_dir.exists()
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -95,7 +95,11 @@ def initial_guess(R_BW1: np.ndarray, n_eta: int = 180) -> tuple[float, float, fl
     R_BW1 : (N, 3, 3) finite first wing frames (left-wing coordinates).
     n_eta : grid points over η ∈ [−90°, 90°).
     """
-    x1, y1 = R_BW1[:, :, 0], R_BW1[:, :, 1]
+    return _initial_guess(R_BW1[:, :, 0], R_BW1[:, :, 1], n_eta)
+
+
+def _initial_guess(x1: np.ndarray, y1: np.ndarray, n_eta: int = 180) -> tuple[float, float, float]:
+    """``initial_guess`` of the samples' x₁ and y₁ (N, 3) each."""
     Sxx, Syy = x1.T @ x1, y1.T @ y1
     Sxy = x1.T @ y1
     eta = -_HALF_PI + np.pi * np.arange(n_eta) / n_eta
@@ -209,16 +213,17 @@ def fit_stroke_plane(R_BW1: np.ndarray, *, min_samples: int = 10) -> StrokePlane
     R = np.asarray(R_BW1, dtype=float)
     if R.ndim != 3 or R.shape[1:] != (3, 3):
         raise ValueError(f"R_BW1 needs shape (N, 3, 3), got {R.shape}")
-    R = R[np.isfinite(R).all(axis=(1, 2))]
+    ok = np.isfinite(R).all(axis=(1, 2))
+    n = int(np.count_nonzero(ok))
     nan = float("nan")
-    if len(R) < min_samples:
+    if n < min_samples:
         return StrokePlaneFit(
-            nan, nan, nan, nan, len(R), (nan, nan, nan), f"{len(R)} samples, need ≥ {min_samples}"
+            nan, nan, nan, nan, n, (nan, nan, nan), f"{n} samples, need ≥ {min_samples}"
         )
     # (x₁, y₁) of each sample as one contiguous row: θw = asin(U · w(p)), w = (cos η n, sin η n)
-    U = np.concatenate([R[:, :, 0], R[:, :, 1]], axis=1)  # (N, 6)
-    p0 = initial_guess(R)
-    sol = _solve(U, np.array(p0))
-    g, b, e = canonical(*sol)
-    rms = float(np.sqrt(np.mean(deviations(R, g, b, e) ** 2)))
-    return StrokePlaneFit(g, b, e, rms, len(R), p0)
+    U = np.concatenate([R[ok, :, 0], R[ok, :, 1]], axis=1)  # (N, 6)
+    p0 = _initial_guess(U[:, :3], U[:, 3:])
+    g, b, e = canonical(*_solve(U, np.array(p0)))
+    s = np.clip(U @ _w_derivatives(np.array([g, b, e]))[0][:, 0], -1.0, 1.0)
+    rms = float(np.sqrt(np.mean(np.arcsin(s) ** 2)))
+    return StrokePlaneFit(g, b, e, rms, n, p0)

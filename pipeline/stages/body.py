@@ -182,7 +182,7 @@ def _com(ctx: Context, template: Template) -> tuple[np.ndarray | None, ComFit | 
 def measure(ctx: Context) -> Measured:
     """The raw pose of every flight frame (no smoothing), from the trial and points3d."""
     cfg = ctx.config
-    frames, time_s, pts = points_array(ctx.table("points3d.parquet", POINT_COLUMNS))
+    frames, time_s, pts = points_array(ctx.table("points3d.parquet", POINT_COLUMNS, keep=False))
     yframe = pts[:, np.array(cfg.yframe) - 1]
     template = _template(ctx)
     com_yframe, com_fit = _com(ctx, template)

@@ -194,6 +194,7 @@ def compute(ctx: Context) -> StageResult:
         )
     units = {**UNITS_2D, **dict.fromkeys("xyz", cfg.units)}
     texts = dltdv_texts(tri.xyz, tri.residual_px)
+    del tri  # the per-camera distances and counts (hundreds of MB at 100k frames) go now
     return StageResult({"points3d.parquet": Table(df, units)}, summary=summary, texts=texts)
 
 
