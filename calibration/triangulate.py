@@ -118,13 +118,19 @@ def _residual(d: np.ndarray, w: np.ndarray) -> np.ndarray:
     """DLTdv residual over the cameras with w > 0; NaN with < 2 of them or where a used
     camera's distance is not finite (no point: nothing to measure, not a perfect fit)."""
     n = w.sum(axis=-1)
-    used = w > 0
-    sq = np.where(used, d, 0.0)
-    ss = np.square(sq, out=sq).sum(axis=-1)
-    del sq
-    bad = np.any(used & ~np.isfinite(d), axis=-1)
+    ss = _sum_squares(d, w)  # NaN where a used distance is NaN
     with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where((n >= 2) & ~bad, np.sqrt(ss / (2 * n - 3)), np.nan)
+        return np.where((n >= 2) & np.isfinite(ss), np.sqrt(ss / (2 * n - 3)), np.nan)
+
+
+def _sum_squares(d: np.ndarray, w: np.ndarray, scale: np.ndarray | float = 1.0) -> np.ndarray:
+    """Σ_c (d_c / scale_c)² over the views with w > 0 of each row of d (N, C) → (N,), by
+    blocks of rows (no (N, C) temporaries: 94 MB each at 100k frames × 39 markers)."""
+    out = np.empty(d.shape[0])
+    for a in range(0, d.shape[0], _BLOCK):
+        z = np.where(w[a : a + _BLOCK] > 0, d[a : a + _BLOCK] / scale, 0.0)
+        out[a : a + _BLOCK] = np.einsum("nc,nc->n", z, z)
+    return out
 
 
 # The default ("auto") outlier rule, scale-aware. A view's *deleted residual* e is its
@@ -395,10 +401,7 @@ def triangulate(
             # Screen: a view's m² is (nearly) the drop in the point's σ-normalised sum of
             # squares when it is left out, so only points whose sum exceeds (a margin
             # under) AUTO_K² can hold an outlier (a few per cent of clean points).
-            z = d / np.fmax(np.nan_to_num(sigma), 1e-9)  # one (N, C) temporary, in place
-            z[~(w > 0)] = 0.0
-            q = np.nan_to_num(np.square(z, out=z), copy=False).sum(axis=1)
-            del z
+            q = np.nan_to_num(_sum_squares(d, w, np.fmax(np.nan_to_num(sigma), 1e-9)))
             screen = np.flatnonzero(many & ~(q <= (_SCREEN * AUTO_K) ** 2))
             e_px, m = _deleted_residuals(L, clean, w, screen, np.nan_to_num(sigma))
             candidates = np.zeros(w.shape, bool)

@@ -111,10 +111,17 @@ def points_array(df: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
     Point p (1-based) is xyz[:, p − 1]; a point missing from a frame's rows is NaN.
     """
-    frames, fi = np.unique(df["frame"].to_numpy(), return_inverse=True)
-    P = int(df["point"].max()) if len(df) else 0
+    fr = df["frame"].to_numpy()
+    if len(fr) and (fr[1:] >= fr[:-1]).all():  # as the stage writes it: no sort needed
+        new = np.r_[True, fr[1:] != fr[:-1]]
+        frames, fi = fr[new], np.cumsum(new) - 1
+    else:
+        frames, fi = np.unique(fr, return_inverse=True)
+    pt = df["point"].to_numpy() - 1
+    P = int(pt.max()) + 1 if len(df) else 0
     xyz = np.full((len(frames), P, 3), np.nan)
-    xyz[fi, df["point"].to_numpy() - 1] = df[["x", "y", "z"]].to_numpy(dtype=float)
+    for a, axis in enumerate("xyz"):  # column by column: no (rows, 3) copy of the table
+        xyz[fi, pt, a] = df[axis].to_numpy(dtype=float)
     time_s = np.full(len(frames), np.nan)
     time_s[fi] = df["time_s"].to_numpy(dtype=float)
     return frames, time_s, xyz

@@ -16,6 +16,7 @@ import pandas as pd
 
 from ..config import WINGS, TrialConfig
 from ..io import read_metadata
+from ..parallel import thread_map
 from ..runner import Context, Stage, StageResult, Table
 from ..smoothing import lowess, window_samples
 from ..wingbeat import estimate_wingbeat
@@ -131,11 +132,12 @@ def wingbeat_table(
     """wings.parquet and body.parquet rows → (wingbeats rows without ``trial``, warnings)."""
     omega_of = body.drop_duplicates("frame").set_index("frame")[["omega_x", "omega_y", "omega_z"]]
     # frame × series arrays, so that each LOWESS runs once over every series.
-    piv = wings.pivot_table(
+    # One row per (frame, wing, station) in wings.parquet: a pivot, no aggregation
+    # (pivot_table's groupby is 3.5x slower at 100k frames).
+    piv = wings.pivot(
         index="frame",
         columns=["wing", "station"],
         values=["stroke_deg", "deviation_deg", "pitch_deg", "time_s"],
-        dropna=False,
     ).sort_index()
     frames_all = np.arange(piv.index.min(), piv.index.max() + 1) if len(piv) else np.empty(0, int)
     piv = piv.reindex(frames_all)
@@ -160,8 +162,9 @@ def wingbeat_table(
     time0 = float(np.nanmin(piv["time_s"].to_numpy(dtype=float))) if F else 0.0
     parts, starts, notes = {}, {}, []
     order = {w: i for i, w in enumerate(WINGS)}
-    for j, (w, st) in enumerate(series):
-        cols, s = _series(
+
+    def one(j: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        return _series(
             frames_all,
             arr["stroke_deg"][:, j],
             arr["deviation_deg"][:, j],
@@ -172,6 +175,9 @@ def wingbeat_table(
             smooth_window,
             (sm_v[:, j], sm_d[:, j], dev_s[:, j]),
         )
+
+    # The series are independent and their work is NumPy's: in threads, one per core.
+    for (w, st), (cols, s) in zip(series, thread_map(one, range(len(series))), strict=True):
         cols["t_start_s"] = cols["t_start_s"] + time0
         parts[(w, st)], starts[(w, st)] = cols, s + time0
         if not len(cols["t_start_s"]):
@@ -200,7 +206,7 @@ def _wingbeat_hz(ctx: Context, wings: pd.DataFrame) -> tuple[float | None, str]:
         hz = None
     if hz:
         return float(hz), "wings stage"
-    piv = wings.pivot_table(index="frame", columns=["wing", "station"], values="stroke_deg")
+    piv = wings.pivot(index="frame", columns=["wing", "station"], values="stroke_deg").sort_index()
     est = estimate_wingbeat(piv.to_numpy(dtype=float), cfg.fps)
     return (est.hz, "stroke angle") if est else (None, f"none ({est.reason})")
 
