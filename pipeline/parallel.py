@@ -28,13 +28,15 @@ __all__ = [
     "in_thread_map",
     "process_pool",
     "release_memory",
+    "thread_budget",
     "thread_map",
 ]
 
 T = TypeVar("T")
 U = TypeVar("U")
 
-THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "DFPIPE_THREADS")
+"""Environment variables that cap threads: the numeric libraries' and ``thread_map``'s."""
 
 
 def default_jobs() -> int:
@@ -45,10 +47,20 @@ def default_jobs() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+def thread_budget() -> int:
+    """Threads ``thread_map`` may use: ``DFPIPE_THREADS`` when set (a batch worker's is 1,
+    its process being one of one per core), else one per core."""
+    try:
+        return max(1, int(os.environ["DFPIPE_THREADS"]))
+    except (KeyError, ValueError):
+        return default_jobs()
+
+
 @contextmanager
 def capped_threads() -> Iterator[None]:
-    """Within the block, this process's environment caps the numeric thread pools at one
-    thread (workers started inside inherit it); the previous values come back after."""
+    """Within the block, this process's environment caps the numeric thread pools and
+    ``thread_map`` at one thread (workers started inside inherit it); the previous values
+    come back after."""
     old = {k: os.environ.get(k) for k in THREAD_VARS}
     for k in THREAD_VARS:
         os.environ[k] = "1"
@@ -89,7 +101,7 @@ def thread_map(fn: Callable[[U], T], items: Sequence[U]) -> list[T]:
     For work that runs outside the GIL (pyarrow's parser, numpy's copies). The first
     failing item, in the order of ``items``, raises its error, as the loop would.
     """
-    workers = min(len(items), default_jobs())
+    workers = min(len(items), thread_budget())
     if workers <= 1 or in_thread_map():
         return [fn(x) for x in items]
 

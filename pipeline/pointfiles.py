@@ -51,7 +51,7 @@ import pandas as pd
 from .errors import TrialError
 from .fsguard import read_input
 from .io import atomic_write
-from .parallel import default_jobs, in_thread_map, thread_map
+from .parallel import in_thread_map, thread_budget, thread_map
 
 __all__ = [
     "PointTable",
@@ -374,7 +374,7 @@ def _fast_rows(path: Path, header_lines: int = 1) -> tuple[str, np.ndarray] | No
     K = header.count(",") + 1
     names = [f"c{j}" for j in range(K)]
     # one piece per core, unless the cores already read other files (DeepLabCut's cameras)
-    n = 1 if in_thread_map() else min(default_jobs(), (stop - start) // _SPLIT_BYTES)
+    n = 1 if in_thread_map() else min(thread_budget(), (stop - start) // _SPLIT_BYTES)
     values = None
     try:
         if n >= 2:

@@ -20,7 +20,7 @@ from ..formats import read_tracks, source, track_files
 from ..formats.cache import release
 from ..formats.dltdv import read_xypts, read_xyz
 from ..io import string_column
-from ..parallel import default_jobs, thread_map
+from ..parallel import thread_budget, thread_map
 from ..runner import Context, Stage, StageResult, Table
 from .calibration import load_rig
 
@@ -123,7 +123,7 @@ def _csv_bytes(values: np.ndarray, names: list[str], block: int = 16_384) -> Ite
         return out.getvalue().to_pybytes()
 
     starts = range(0, max(len(values), 1), block)
-    step = default_jobs()
+    step = thread_budget()
     for i in range(0, len(starts), step):
         yield from thread_map(text, starts[i : i + step])
 
