@@ -554,7 +554,7 @@ def test_a_large_file_read_in_pieces_equals_one_read(tmp_path, monkeypatch, end,
     path = _write(tmp_path, XY2 + body + end)  # (a header line ends in LF or CRLF)
     whole = pointfiles._fast_values(path)
     monkeypatch.setattr(pointfiles, "_SPLIT_BYTES", 64)
-    monkeypatch.setattr(pointfiles, "default_jobs", lambda: pieces)
+    monkeypatch.setattr(pointfiles, "thread_budget", lambda: pieces)
     split = pointfiles._fast_values(path)
     assert whole is not None and split is not None
     np.testing.assert_array_equal(split[1], vals)
