@@ -157,10 +157,11 @@ def _cmd_export_dlt(args: argparse.Namespace) -> int:
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
-    from .report import write_trial_report
-    from .report.dataset import is_dataset, write_dataset_report
+    from .report import is_dataset, write_trial_report
 
     if is_dataset(args.target):
+        from .report.dataset import write_dataset_report
+
         if args.out:
             raise TrialError(None, "--out", "a dataset's page is written into the dataset")
         print(f"dataset report → {write_dataset_report(args.target)}")

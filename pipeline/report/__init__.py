@@ -9,7 +9,19 @@ from pathlib import Path
 
 from .figures import INSTALL_HINT, MissingMatplotlib
 
-__all__ = ["INSTALL_HINT", "MissingMatplotlib", "write_trial_report"]
+__all__ = ["INSTALL_HINT", "MissingMatplotlib", "is_dataset", "write_trial_report"]
+
+TRIALS = "trials.parquet"  # a dataset's table of trials (spec "Many trials: one dataset")
+
+
+def is_dataset(path: str | Path) -> bool:
+    """Whether ``path`` is a dataset (holds trials.parquet) rather than a trial.
+
+    Here, not in ``report.dataset``: ``dfpipe report TRIAL`` asks it before the trial's
+    helper process starts, and importing ``report.dataset`` (pandas, the page's code) first
+    kept the helper from overlapping its imports with this process's.
+    """
+    return (Path(path) / TRIALS).is_file()
 
 
 def write_trial_report(

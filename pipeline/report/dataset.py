@@ -19,17 +19,13 @@ import pandas as pd
 
 from ..errors import TrialError
 from ..io import atomic_write, read_table
+from . import TRIALS, is_dataset
 from . import figures as F
 from .trial import _esc, _fmt, _img, _note, _Page, _series, render_page
 
 __all__ = ["is_dataset", "read_partitions", "write_dataset_report"]
 
-TRIALS = "trials.parquet"
 PART = "part-0.parquet"
-
-
-def is_dataset(path: str | Path) -> bool:
-    return (Path(path) / TRIALS).is_file()
 
 
 def read_partitions(dataset: Path, table: str, columns: list[str] | None = None) -> pd.DataFrame:

@@ -139,3 +139,25 @@ def test_a_stuck_helper_is_given_up(trial, monkeypatch):
     page = write_trial_report(trial, jobs=2)
     assert answers == [None]  # given up, so drawn here
     assert {"flight", "body", "omega"} <= set(page_data(page))
+
+
+def test_the_command_starts_the_helper_before_importing_pandas(trial):
+    """`dfpipe report TRIAL` starts its helper process before importing the page's code
+    (pandas and all), so the two processes' imports overlap; a dataset is told apart
+    without that import."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "from dfpipe.pipeline.report import helper\n"
+        "def start(*args):\n"
+        "    print('pandas' in sys.modules, flush=True)\n"
+        "    raise SystemExit(0)\n"
+        "helper.start = start\n"
+        "from dfpipe.pipeline.cli import main\n"
+        f"main(['report', {str(trial)!r}, '--jobs', '2'])\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["False"]
