@@ -21,14 +21,17 @@ from ..errors import MissingExtra
 __all__ = [
     "Figure",
     "MissingMatplotlib",
+    "emptied",
     "figure",
     "gc_paused",
     "png_base64",
     "require_matplotlib",
+    "reusing_figures",
 ]
 
 INSTALL_HINT = "the report needs matplotlib: pip install 'dfpipe[report]'"
 DPI = 90
+XLABEL_BELOW_IN = 0.264  # the x label's top below its axes (inches), as matplotlib puts it
 COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#17becf")
 
 
@@ -90,7 +93,15 @@ def figure(
     wspace: float = 0.25,
     **kw,
 ):
-    """(fig, axes array (nrows, ncols)) with shared defaults; margins in inches."""
+    """(fig, axes array (nrows, ncols)) with shared defaults; margins in inches.
+
+    Within ``reusing_figures``, a figure of the same layout already saved is handed out
+    again, emptied (``emptied``).
+    """
+    key = (nrows, ncols, width, height, left, right, top, bottom, hspace, wspace)
+    key += tuple(sorted(kw.items()))
+    if _spare is not None and key in _spare:
+        return emptied(_spare.pop(key))
     fig = Figure(width, height)
     grid = dict(
         left=left / width,
@@ -106,13 +117,67 @@ def figure(
     # the automatic one every axes measured its x axis, making ticks for it, at each draw.
     with matplotlib.rc_context({"axes.titley": 1.0}):
         axes = fig.subplots(nrows, ncols, squeeze=False, gridspec_kw=grid, **kw)
+    from matplotlib.transforms import ScaledTranslation
+
     for ax in axes.flat:
+        # The x label at a fixed distance below the axes, where matplotlib puts it below
+        # one row of 8 pt tick labels: placing it itself, matplotlib measured the tick
+        # labels of every axes sharing x at each draw (a twelve-panel figure: 144 times).
+        below = ScaledTranslation(0, -XLABEL_BELOW_IN, fig.dpi_scale_trans)
+        ax.xaxis.set_label_coords(0.5, 0.0, transform=ax.transAxes + below)
         ax.grid(True, lw=0.4, alpha=0.5)
         ax.tick_params(labelsize=8)
         # Few ticks: making tick objects is most of the time of a many-panel figure.
         ax.xaxis.set_major_locator(_in_view_locator(5))
         ax.yaxis.set_major_locator(_in_view_locator(3))
+    fig._dfpipe_axes, fig._dfpipe_layout = axes, key  # for emptied() and png_base64
     return fig, axes
+
+
+_spare: dict[tuple, object] | None = None  # saved figures by layout, in reusing_figures
+
+
+@contextmanager
+def reusing_figures() -> Iterator[None]:
+    """Within it, a figure of ``figure`` is kept once ``png_base64`` has saved it (unless
+    axes were added to it, e.g. a colorbar) and handed out emptied for the next figure of
+    its layout, e.g. ω after the Euler angles, the ensembles after the wing angles.
+    Nothing is kept after it."""
+    global _spare
+    outer, _spare = _spare, {}
+    try:
+        yield
+    finally:
+        _spare = outer
+
+
+def emptied(fig):
+    """``fig`` (made by ``figure``, saved) with its axes emptied for the next figure of the
+    same layout, and its axes array (nrows, ncols).
+
+    The axes keep their tick objects and styling: making the axes and their ticks anew was
+    a third of a figure's time. Removed: every artist drawn in them, legends, titles and
+    labels; limits are autoscaled again, the colour cycle restarts and the locators are the
+    ones ``figure`` sets.
+    """
+    for ax in fig.axes:
+        for art in [*ax.lines, *ax.collections, *ax.patches, *ax.texts, *ax.images]:
+            art.remove()
+        if ax.legend_ is not None:
+            ax.legend_.remove()
+        for loc in ("left", "center", "right"):
+            ax.set_title("", loc=loc)
+        ax.set_xlabel("")
+        ax.set_ylabel("")
+        ax.set_prop_cycle(None)  # the next line's default colour is the first again
+        ax.relim()
+        ax.autoscale(True)
+        ax.set_aspect("auto")
+        ax.xaxis.set_major_locator(_in_view_locator(5))
+        ax.yaxis.set_major_locator(_in_view_locator(3))
+    for leg in list(fig.legends):
+        leg.remove()
+    return fig, fig._dfpipe_axes
 
 
 @cache
@@ -166,6 +231,9 @@ def png_base64(fig) -> str:
     # Light compression: level 6 (the default) took a quarter of the report's time for
     # pages 30 % smaller.
     fig.savefig(buf, format="png", dpi=DPI, pil_kwargs={"compress_level": 1})
+    axes = getattr(fig, "_dfpipe_axes", None)
+    if _spare is not None and axes is not None and len(fig.axes) == axes.size:
+        _spare[fig._dfpipe_layout] = fig
     return base64.b64encode(buf.getvalue()).decode("ascii")
 
 

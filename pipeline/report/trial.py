@@ -642,7 +642,7 @@ def _sec_body(T: TrialTables, P: _Page) -> None:
     w = b[["omega_x", "omega_y", "omega_z"]].to_numpy(dtype=float)
     use_q = (b["omega_source"] == "quaternion").to_numpy()
     keep = D.decimate_index(np.concatenate([w, w_e, w_q], axis=1))
-    fig, ax = F.figure(3, 1, 11, 6.0, sharex=True)
+    fig, ax = F.figure(3, 1, 11, 6.0, sharex=True)  # the Euler angles' one, reused
     for i, c in enumerate(("omega_x", "omega_y", "omega_z")):
         a = ax[i, 0]
         F.shade(a, t, use_q, color="#9467bd", label="table uses quaternion ω")
@@ -961,7 +961,7 @@ def _draw(T: TrialTables, names: Sequence[str]) -> list[dict[str, Any]]:
     """The named sections of SECTIONS, each as {"name", "toc", "sections", "data"}."""
     by_name = {sec.__name__: sec for sec in SECTIONS}
     parts = []
-    with F.gc_paused():
+    with F.gc_paused(), F.reusing_figures():
         for name in names:
             P = _Page()
             by_name[name](T, P)

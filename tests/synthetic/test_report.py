@@ -362,3 +362,50 @@ def test_wingbeat_table_equals_the_wingbeats_parquet(flapping):
     html = (trial / "dfpipe" / "report.html").read_text()
     w, s, count, hz = table["rows"][0][:4]
     assert f"<td>{w}</td><td>{s}</td><td>{count}</td><td>{hz:.3f}</td>" in html
+
+
+def _rgba(fig) -> np.ndarray:
+    import base64
+
+    import cv2
+
+    from dfpipe.pipeline.report import figures
+
+    png = base64.b64decode(figures.png_base64(fig))
+    return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+
+
+def test_an_emptied_figure_draws_as_a_new_one():
+    """A figure reused for the next one of its layout (figures.emptied) draws the same
+    pixels as a new figure with the same content: nothing of the first one is left."""
+    from dfpipe.pipeline.report import figures as F
+
+    t = np.linspace(0.0, 2.0, 400)
+
+    def draw(fig, ax, scale):
+        for i in range(3):
+            a = ax[i, 0]
+            x = scale * t
+            F.shade(a, x, (t > 0.5) & (t < 0.7), color="#9467bd", label="span")
+            a.plot(x, scale * np.sin((i + 1) * t), label="sin")  # the default colour
+            F.bands(a, [(x, scale * np.cos(t) - 0.1, scale * np.cos(t) + 0.1, "#1f77b4")])
+            a.set_ylabel(f"y{i} × {scale}", fontsize=8)
+            a.set_title(f"panel {i}", fontsize=9, loc="left")
+            F.vline(a, scale)
+        ax[1, 0].legend(fontsize=7)
+        F.legend_above(ax[0, 0], ncol=2)
+        F.figure_legend(fig, ax[1, 0], ncol=2)
+        ax[-1, 0].set_xlabel(f"time × {scale}")
+
+    fig, ax = F.figure(3, 1, 6, 4.0, top=0.6, sharex=True)
+    draw(fig, ax, 1.0)
+    first = _rgba(fig)
+    fig, ax = F.emptied(fig)
+    draw(fig, ax, 30.0)  # other limits, ticks and labels
+    reused = _rgba(fig)
+    fig, ax = F.figure(3, 1, 6, 4.0, top=0.6, sharex=True)
+    draw(fig, ax, 30.0)
+    new = _rgba(fig)
+    assert reused.shape == new.shape
+    assert np.array_equal(reused, new)  # one process, one renderer: the same pixels
+    assert not np.array_equal(first, new)
