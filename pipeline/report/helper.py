@@ -21,10 +21,11 @@ from typing import Any
 
 __all__ = ["HELPER_SECTIONS", "Helper", "default_jobs", "start"]
 
-# About half the page's drawing time, and the only sections that need scipy.interpolate
-# (phase_average) and scipy.spatial (the flight path's axes, ω from quaternions), which the
-# page's own process then never imports.
-HELPER_SECTIONS = ("_sec_flight", "_sec_body", "_sec_wingbeats")
+# About half the page's drawing time, the helper starting to draw later (it imports as
+# much as the page's process, and scipy.spatial for ω from quaternions and
+# scipy.interpolate for phase_average); the wing angles and the ensembles share one
+# figure (figures.reusing_figures), as do the Euler angles and ω.
+HELPER_SECTIONS = ("_sec_body", "_sec_wings", "_sec_wingbeats")
 TIMEOUT_S = 600.0  # a helper that has not answered by then is taken for stuck
 
 

@@ -120,8 +120,7 @@ def test_the_helper_reads_nothing_until_told_to(trial):
     h = Helper(trial, None)
     h.go()
     parts = h.result()
-    assert [p["name"] for p in parts] == ["_sec_flight", "_sec_body",
-                                          "_sec_wingbeats"]  # fmt: skip
+    assert [p["name"] for p in parts] == ["_sec_body", "_sec_wings", "_sec_wingbeats"]
     h.stop()
 
 
