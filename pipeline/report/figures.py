@@ -27,6 +27,7 @@ __all__ = [
     "png_base64",
     "require_matplotlib",
     "reusing_figures",
+    "row_labels",
 ]
 
 INSTALL_HINT = "the report needs matplotlib: pip install 'dfpipe[report]'"
@@ -271,6 +272,21 @@ def bands(ax, items: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, str]]) -
                 colors.append(color)
     if verts:
         ax.add_collection(PolyCollection(verts, facecolors=colors, alpha=0.15, linewidths=0))
+
+
+def row_labels(ax, labels: Sequence[str], *, fontsize: float) -> None:
+    """Label the rows of an image drawn with rows at y = 0, 1, … at the axes' left edge.
+
+    As text, not as y tick labels: each tick label is a tick object (five artists) to make
+    and draw, most of the time of a heat map with a row per marker.
+    """
+    from matplotlib.ticker import NullLocator
+    from matplotlib.transforms import offset_copy
+
+    ax.yaxis.set_major_locator(NullLocator())
+    at = offset_copy(ax.get_yaxis_transform(), fig=ax.figure, x=-3.5, units="points")
+    for i, label in enumerate(labels):
+        ax.text(0, i, label, transform=at, ha="right", va="center", fontsize=fontsize)
 
 
 def vline(ax, x: float) -> None:

@@ -424,7 +424,7 @@ def _sec_markers(T: TrialTables, P: _Page) -> None:
         (ax[0, 0], "DLTdv residual (px); grey: no 3D point"),
         (ax[1, 0], "cameras used (fewest per bin)"),
     ):
-        a.set_yticks(range(len(names)), names, fontsize=6 if len(names) > 20 else 8)
+        F.row_labels(a, names, fontsize=6 if len(names) > 20 else 8)
         a.set_title(what, fontsize=9)
         a.grid(False)
     ax[1, 0].set_xlabel("time (s)")

@@ -409,3 +409,26 @@ def test_an_emptied_figure_draws_as_a_new_one():
     assert reused.shape == new.shape
     assert np.array_equal(reused, new)  # one process, one renderer: the same pixels
     assert not np.array_equal(first, new)
+
+
+def test_row_labels_sit_on_their_rows():
+    """The marker names of the heat maps (figures.row_labels, text rather than tick labels)
+    are centred on their image rows, in order, left of the axes."""
+    from dfpipe.pipeline.report import figures as F
+
+    names = [f"marker{i}" for i in range(39)]
+    fig, ax = F.figure(1, 1, 8, 6)
+    a = ax[0, 0]
+    a.imshow(np.arange(39.0)[:, None] * np.ones((1, 50)), aspect="auto", extent=(0, 1, 38.5, -0.5))
+    F.row_labels(a, names, fontsize=6)
+    F.png_base64(fig)  # drawn as in the page
+    r = fig.canvas.get_renderer()
+    texts = [t for t in a.texts]
+    assert [t.get_text() for t in texts] == names
+    left = a.get_window_extent(r).x0
+    for i, t in enumerate(texts):
+        box = t.get_window_extent(r)
+        row_y = a.transData.transform((0.5, i))[1]
+        assert abs((box.y0 + box.y1) / 2 - row_y) < 1.0  # px, at 90 dpi rows are 12 px apart
+        assert box.x1 < left
+    assert len(a.yaxis.get_majorticklocs()) == 0  # no tick objects for the rows
