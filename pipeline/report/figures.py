@@ -24,6 +24,7 @@ __all__ = [
     "emptied",
     "figure",
     "gc_paused",
+    "max_points",
     "png_base64",
     "require_matplotlib",
     "reusing_figures",
@@ -272,6 +273,15 @@ def bands(ax, items: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, str]]) -
                 colors.append(color)
     if verts:
         ax.add_collection(PolyCollection(verts, facecolors=colors, alpha=0.15, linewidths=0))
+
+
+def max_points(ax) -> int:
+    """Samples worth drawing per line across ``ax``: two per pixel column (a bucket's
+    smallest and largest value, as ``data.decimate_index`` keeps them); the eye cannot tell
+    more, and the 2,000 of ``data.MAX_POINTS`` are three times that for a panel a third of
+    the page wide."""
+    fig = ax.get_figure()
+    return max(2 * round(ax.get_position().width * fig.get_figwidth() * fig.dpi), 100)
 
 
 def row_labels(ax, labels: Sequence[str], *, fontsize: float) -> None:

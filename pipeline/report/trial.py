@@ -301,7 +301,7 @@ def _sec_reprojection(T: TrialTables, P: _Page) -> None:
             ]
         )
     if med is not None:
-        keep = D.decimate_index(med)
+        keep = D.decimate_index(med, F.max_points(ax[0, 1]))
         for c, name in enumerate(rig.names):
             ax[0, 1].plot(t[keep], med[keep, c], lw=0.8, color=F.COLORS[c % 7], label=name)
             series[name] = _series(med[keep, c])
@@ -703,7 +703,7 @@ def _sec_wings(T: TrialTables, P: _Page) -> None:
                 if s is None:
                     continue
                 y = s[c].to_numpy(dtype=float)
-                keep = D.decimate_index(y)
+                keep = D.decimate_index(y, F.max_points(a))
                 # Inner drawn widest and palest, outer thinnest: where the stations agree
                 # (a stiff wing) every one still shows.
                 wide = len(stations) > 1

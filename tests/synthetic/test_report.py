@@ -432,3 +432,15 @@ def test_row_labels_sit_on_their_rows():
         assert abs((box.y0 + box.y1) / 2 - row_y) < 1.0  # px, at 90 dpi rows are 12 px apart
         assert box.x1 < left
     assert len(a.yaxis.get_majorticklocs()) == 0  # no tick objects for the rows
+
+
+def test_lines_keep_two_samples_per_pixel_column():
+    """figures.max_points: two samples (a bucket's min and max) per pixel column of the
+    axes, so a panel a third of the page wide draws a third of the samples."""
+    from dfpipe.pipeline.report import figures as F
+
+    fig, ax = F.figure(4, 3, 12, 8.9, top=0.6, sharex=True, wspace=0.22)
+    width_px = ax[0, 0].get_window_extent(fig.canvas.get_renderer()).width
+    assert abs(F.max_points(ax[0, 0]) - 2 * width_px) <= 2
+    wide, _ = F.figure(1, 1, 11, 3.0)
+    assert 3 * F.max_points(ax[0, 0]) == pytest.approx(F.max_points(wide.axes[0]), rel=0.1)
