@@ -21,11 +21,11 @@ from typing import Any
 
 __all__ = ["HELPER_SECTIONS", "Helper", "default_jobs", "start"]
 
-# About half the page's drawing time, the helper starting to draw later (it imports as
-# much as the page's process, and scipy.spatial for ω from quaternions and
-# scipy.interpolate for phase_average); the wing angles and the ensembles share one
-# figure (figures.reusing_figures), as do the Euler angles and ω.
-HELPER_SECTIONS = ("_sec_body", "_sec_wings", "_sec_wingbeats")
+# The wing angles and the ensembles: they share one figure (figures.reusing_figures), and
+# are 45 % of the page's drawing, as the helper starts drawing later: it imports as much
+# as the page's process and scipy.interpolate for phase_average (which imports all of
+# scipy.optimize, 0.5–1 s), which the page's process then never imports.
+HELPER_SECTIONS = ("_sec_wings", "_sec_wingbeats")
 TIMEOUT_S = 600.0  # a helper that has not answered by then is taken for stuck
 
 
@@ -96,7 +96,6 @@ def start(trial: str | Path, out: str | Path | None, jobs: int | None) -> Helper
 def main(argv: list[str]) -> int:
     trial, out, names = argv
     # Imports first, while the page's process does its own.
-    from .. import angular  # noqa: F401  (scipy.spatial, for the body sections)
     from ..analysis import phase_average  # noqa: F401  (scipy.interpolate)
     from . import figures
     from .trial import _draw, _resolve, load_tables

@@ -120,7 +120,7 @@ def test_the_helper_reads_nothing_until_told_to(trial):
     h = Helper(trial, None)
     h.go()
     parts = h.result()
-    assert [p["name"] for p in parts] == ["_sec_body", "_sec_wings", "_sec_wingbeats"]
+    assert [p["name"] for p in parts] == ["_sec_wings", "_sec_wingbeats"]
     h.stop()
 
 
@@ -137,7 +137,8 @@ def test_a_stuck_helper_is_given_up(trial, monkeypatch):
     monkeypatch.setattr(helper.Helper, "result", lambda self: answers.append(result(self)))
     page = write_trial_report(trial, jobs=2)
     assert answers == [None]  # given up, so drawn here
-    assert {"flight", "body", "omega"} <= set(page_data(page))
+    assert "wings" in page_data(page)  # the helper's sections
+    assert '<section id="wingbeats">' in page.read_text()
 
 
 def test_the_command_starts_the_helper_before_importing_pandas(trial):
