@@ -162,6 +162,8 @@ def emptied(fig):
     labels; limits are autoscaled again, the colour cycle restarts and the locators are the
     ones ``figure`` sets.
     """
+    import matplotlib
+
     for ax in fig.axes:
         for art in [*ax.lines, *ax.collections, *ax.patches, *ax.texts, *ax.images]:
             art.remove()
@@ -169,8 +171,9 @@ def emptied(fig):
             ax.legend_.remove()
         for loc in ("left", "center", "right"):
             ax.set_title("", loc=loc)
-        ax.set_xlabel("")
-        ax.set_ylabel("")
+        for label in (ax.xaxis.label, ax.yaxis.label):  # set_title("") resets its own font
+            label.set_text("")
+            label.set_fontsize(matplotlib.rcParams["axes.labelsize"])
         ax.set_prop_cycle(None)  # the next line's default colour is the first again
         ax.relim()
         ax.autoscale(True)

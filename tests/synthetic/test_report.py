@@ -382,7 +382,7 @@ def test_an_emptied_figure_draws_as_a_new_one():
 
     t = np.linspace(0.0, 2.0, 400)
 
-    def draw(fig, ax, scale):
+    def draw(fig, ax, scale, label_size=None):
         for i in range(3):
             a = ax[i, 0]
             x = scale * t
@@ -395,10 +395,10 @@ def test_an_emptied_figure_draws_as_a_new_one():
         ax[1, 0].legend(fontsize=7)
         F.legend_above(ax[0, 0], ncol=2)
         F.figure_legend(fig, ax[1, 0], ncol=2)
-        ax[-1, 0].set_xlabel(f"time × {scale}")
+        ax[-1, 0].set_xlabel(f"time × {scale}", **({"fontsize": label_size} if label_size else {}))
 
     fig, ax = F.figure(3, 1, 6, 4.0, top=0.6, sharex=True)
-    draw(fig, ax, 1.0)
+    draw(fig, ax, 1.0, label_size=6)  # a font size the next figure does not ask for
     first = _rgba(fig)
     fig, ax = F.emptied(fig)
     draw(fig, ax, 30.0)  # other limits, ticks and labels
