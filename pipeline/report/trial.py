@@ -301,7 +301,7 @@ def _sec_reprojection(T: TrialTables, P: _Page) -> None:
             ]
         )
     if med is not None:
-        keep = D.decimate_index(med)
+        keep = D.decimate_index(med, F.max_points(ax[0, 1]))
         for c, name in enumerate(rig.names):
             ax[0, 1].plot(t[keep], med[keep, c], lw=0.8, color=F.COLORS[c % 7], label=name)
             series[name] = _series(med[keep, c])
@@ -424,7 +424,7 @@ def _sec_markers(T: TrialTables, P: _Page) -> None:
         (ax[0, 0], "DLTdv residual (px); grey: no 3D point"),
         (ax[1, 0], "cameras used (fewest per bin)"),
     ):
-        a.set_yticks(range(len(names)), names, fontsize=6 if len(names) > 20 else 8)
+        F.row_labels(a, names, fontsize=6 if len(names) > 20 else 8)
         a.set_title(what, fontsize=9)
         a.grid(False)
     ax[1, 0].set_xlabel("time (s)")
@@ -642,7 +642,7 @@ def _sec_body(T: TrialTables, P: _Page) -> None:
     w = b[["omega_x", "omega_y", "omega_z"]].to_numpy(dtype=float)
     use_q = (b["omega_source"] == "quaternion").to_numpy()
     keep = D.decimate_index(np.concatenate([w, w_e, w_q], axis=1))
-    fig, ax = F.figure(3, 1, 11, 6.0, sharex=True)
+    fig, ax = F.figure(3, 1, 11, 6.0, sharex=True)  # the Euler angles' one, reused
     for i, c in enumerate(("omega_x", "omega_y", "omega_z")):
         a = ax[i, 0]
         F.shade(a, t, use_q, color="#9467bd", label="table uses quaternion ω")
@@ -703,7 +703,7 @@ def _sec_wings(T: TrialTables, P: _Page) -> None:
                 if s is None:
                     continue
                 y = s[c].to_numpy(dtype=float)
-                keep = D.decimate_index(y)
+                keep = D.decimate_index(y, F.max_points(a))
                 # Inner drawn widest and palest, outer thinnest: where the stations agree
                 # (a stiff wing) every one still shows.
                 wide = len(stations) > 1
@@ -961,7 +961,7 @@ def _draw(T: TrialTables, names: Sequence[str]) -> list[dict[str, Any]]:
     """The named sections of SECTIONS, each as {"name", "toc", "sections", "data"}."""
     by_name = {sec.__name__: sec for sec in SECTIONS}
     parts = []
-    with F.gc_paused():
+    with F.gc_paused(), F.reusing_figures():
         for name in names:
             P = _Page()
             by_name[name](T, P)

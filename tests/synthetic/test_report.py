@@ -362,3 +362,85 @@ def test_wingbeat_table_equals_the_wingbeats_parquet(flapping):
     html = (trial / "dfpipe" / "report.html").read_text()
     w, s, count, hz = table["rows"][0][:4]
     assert f"<td>{w}</td><td>{s}</td><td>{count}</td><td>{hz:.3f}</td>" in html
+
+
+def _rgba(fig) -> np.ndarray:
+    import base64
+
+    import cv2
+
+    from dfpipe.pipeline.report import figures
+
+    png = base64.b64decode(figures.png_base64(fig))
+    return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_UNCHANGED)
+
+
+def test_an_emptied_figure_draws_as_a_new_one():
+    """A figure reused for the next one of its layout (figures.emptied) draws the same
+    pixels as a new figure with the same content: nothing of the first one is left."""
+    from dfpipe.pipeline.report import figures as F
+
+    t = np.linspace(0.0, 2.0, 400)
+
+    def draw(fig, ax, scale, label_size=None):
+        for i in range(3):
+            a = ax[i, 0]
+            x = scale * t
+            F.shade(a, x, (t > 0.5) & (t < 0.7), color="#9467bd", label="span")
+            a.plot(x, scale * np.sin((i + 1) * t), label="sin")  # the default colour
+            F.bands(a, [(x, scale * np.cos(t) - 0.1, scale * np.cos(t) + 0.1, "#1f77b4")])
+            a.set_ylabel(f"y{i} × {scale}", fontsize=8)
+            a.set_title(f"panel {i}", fontsize=9, loc="left")
+            F.vline(a, scale)
+        ax[1, 0].legend(fontsize=7)
+        F.legend_above(ax[0, 0], ncol=2)
+        F.figure_legend(fig, ax[1, 0], ncol=2)
+        ax[-1, 0].set_xlabel(f"time × {scale}", **({"fontsize": label_size} if label_size else {}))
+
+    fig, ax = F.figure(3, 1, 6, 4.0, top=0.6, sharex=True)
+    draw(fig, ax, 1.0, label_size=6)  # a font size the next figure does not ask for
+    first = _rgba(fig)
+    fig, ax = F.emptied(fig)
+    draw(fig, ax, 30.0)  # other limits, ticks and labels
+    reused = _rgba(fig)
+    fig, ax = F.figure(3, 1, 6, 4.0, top=0.6, sharex=True)
+    draw(fig, ax, 30.0)
+    new = _rgba(fig)
+    assert reused.shape == new.shape
+    assert np.array_equal(reused, new)  # one process, one renderer: the same pixels
+    assert not np.array_equal(first, new)
+
+
+def test_row_labels_sit_on_their_rows():
+    """The marker names of the heat maps (figures.row_labels, text rather than tick labels)
+    are centred on their image rows, in order, left of the axes."""
+    from dfpipe.pipeline.report import figures as F
+
+    names = [f"marker{i}" for i in range(39)]
+    fig, ax = F.figure(1, 1, 8, 6)
+    a = ax[0, 0]
+    a.imshow(np.arange(39.0)[:, None] * np.ones((1, 50)), aspect="auto", extent=(0, 1, 38.5, -0.5))
+    F.row_labels(a, names, fontsize=6)
+    F.png_base64(fig)  # drawn as in the page
+    r = fig.canvas.get_renderer()
+    texts = [t for t in a.texts]
+    assert [t.get_text() for t in texts] == names
+    left = a.get_window_extent(r).x0
+    for i, t in enumerate(texts):
+        box = t.get_window_extent(r)
+        row_y = a.transData.transform((0.5, i))[1]
+        assert abs((box.y0 + box.y1) / 2 - row_y) < 1.0  # px, at 90 dpi rows are 12 px apart
+        assert box.x1 < left
+    assert len(a.yaxis.get_majorticklocs()) == 0  # no tick objects for the rows
+
+
+def test_lines_keep_two_samples_per_pixel_column():
+    """figures.max_points: two samples (a bucket's min and max) per pixel column of the
+    axes, so a panel a third of the page wide draws a third of the samples."""
+    from dfpipe.pipeline.report import figures as F
+
+    fig, ax = F.figure(4, 3, 12, 8.9, top=0.6, sharex=True, wspace=0.22)
+    width_px = ax[0, 0].get_window_extent(fig.canvas.get_renderer()).width
+    assert abs(F.max_points(ax[0, 0]) - 2 * width_px) <= 2
+    wide, _ = F.figure(1, 1, 11, 3.0)
+    assert 3 * F.max_points(ax[0, 0]) == pytest.approx(F.max_points(wide.axes[0]), rel=0.1)
