@@ -224,7 +224,8 @@ def read_verified(path: str | Path, sha256: str, columns: list[str] | None = Non
             path, None, "changed since the manifest recorded it (another program?): run again"
         )
     try:
-        table = pq.read_table(pa.BufferReader(data), columns=columns)
+        # ParquetFile, not read_table: the same table without importing pyarrow.dataset
+        table = pq.ParquetFile(pa.BufferReader(data)).read(columns=columns)
     except (OSError, pa.ArrowException) as exc:
         raise TrialError(path, None, f"not a readable Parquet file: {exc}") from exc
     del data

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import codecs
 import csv
+import functools
 import io
 import itertools
 import re
@@ -318,11 +319,26 @@ def _fill(batches, values: np.ndarray, r: int, grow: bool) -> tuple[np.ndarray, 
             grown = np.empty((max(r + n, len(values) * 3 // 2), values.shape[1]))
             grown[:r] = values[:r]
             values = grown
-        for j, col in enumerate(batch.columns):
-            values[r : r + n, j] = col.to_numpy(zero_copy_only=False)
-            nulls += col.null_count
+        if _row_major_tensors():  # one C++ transpose per batch (nulls → NaN), not K copies
+            values[r : r + n] = np.asarray(batch.to_tensor(null_to_nan=True, row_major=True))
+            nulls += sum(col.null_count for col in batch.columns)
+        else:
+            for j, col in enumerate(batch.columns):
+                values[r : r + n, j] = col.to_numpy(zero_copy_only=False)
+                nulls += col.null_count
         r += n
     return values, r, nulls
+
+
+@functools.cache
+def _row_major_tensors() -> bool:
+    import pyarrow as pa
+
+    try:  # pyarrow ≥ 16: RecordBatch.to_tensor(null_to_nan=, row_major=)
+        batch = pa.record_batch([pa.array([1.0, None])], names=["a"])
+        return bool(np.isnan(np.asarray(batch.to_tensor(null_to_nan=True, row_major=True))[1, 0]))
+    except (AttributeError, TypeError):
+        return False
 
 
 def _pieces(path: Path, start: int, stop: int, n: int) -> list[tuple[int, int, int]]:

@@ -42,7 +42,9 @@ def main() -> None:
         write_trial(make_trial(seed=0, n_frames=args.frames), trial)
         assert dfpipe(["run", str(trial), "--quiet"]) == 0
         cmd = [sys.executable, "-m", "dfpipe.pipeline.cli", "report", str(trial)]
-        env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+        # As a user's installed dfpipe runs: bytecode cached (see bench_run.py's _ENV).
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+        env["PYTHONWARNINGS"] = "ignore"
         load0 = os.getloadavg()[0]
         runs = {}
         for jobs in (2, 1):

@@ -41,6 +41,13 @@ print(time.perf_counter() - t0, (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.
 """
 
 
+# The children run as a user's installed dfpipe does: with its modules' bytecode cached.
+# Some shells (CI images, sandboxes) set PYTHONDONTWRITEBYTECODE=1, which makes every process
+# compile dfpipe's ~60 modules from source again (≈ 0.45 s of start-up on the reference
+# machine); the first child then writes the cache.
+_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
+
 def _load() -> str:
     return f"load {os.getloadavg()[0]:.2f}"
 
@@ -49,7 +56,7 @@ def _timed(cmd: list[str]) -> tuple[float, float, float]:
     """Run cmd; (wall s, CPU s of the child, peak RSS MB of the child)."""
     with tempfile.TemporaryFile() as err:
         t0 = time.perf_counter()
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err)
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=_ENV)
         _, status, ru = os.wait4(proc.pid, 0)  # the child's own rusage (ru_maxrss in KB)
         wall = time.perf_counter() - t0
         code = os.waitstatus_to_exitcode(status)
@@ -67,7 +74,11 @@ def _dfpipe() -> list[str]:
 def _child(body: str) -> tuple[float, float, float, float]:
     """Run body in a fresh interpreter: (wall s, CPU s, RSS MB before, peak RSS MB)."""
     out = subprocess.run(
-        [sys.executable, "-c", _CHILD.format(body=body)], capture_output=True, text=True, check=True
+        [sys.executable, "-c", _CHILD.format(body=body)],
+        capture_output=True,
+        text=True,
+        check=True,
+        env=_ENV,
     )
     wall, cpu, r0, r1 = (float(x) for x in out.stdout.split()[-4:])
     return wall, cpu, r0 / 1024, r1 / 1024

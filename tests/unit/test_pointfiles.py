@@ -561,3 +561,21 @@ def test_a_large_file_read_in_pieces_equals_one_read(tmp_path, monkeypatch, end,
     np.testing.assert_array_equal(whole[1], vals)
     holed = _write(tmp_path, XY2 + "\n".join([*body.split(end)[:100], "", *body.split(end)[100:]]))
     assert pointfiles._fast_values(holed) is None  # an empty line: the careful path
+
+
+def test_batches_by_tensor_equal_batches_by_column(tmp_path, monkeypatch):
+    # pyarrow ≥ 16 hands a batch over as one row-major tensor (nulls → NaN); older pyarrow
+    # column by column: the same values and the same null count either way.
+    from dfpipe.pipeline import pointfiles
+
+    rng = np.random.default_rng(4)
+    vals = rng.normal(0, 500, (2000, 4)).round(3)
+    vals[rng.random((2000, 4)) < 0.2] = np.nan
+    body = "\n".join(",".join("" if np.isnan(v) else repr(float(v)) for v in row) for row in vals)
+    path = _write(tmp_path, XY2 + body + "\n")
+    assert pointfiles._row_major_tensors()
+    tensor = pointfiles._fast_values(path)
+    monkeypatch.setattr(pointfiles, "_row_major_tensors", lambda: False)
+    by_column = pointfiles._fast_values(path)
+    np.testing.assert_array_equal(tensor[1], vals)
+    np.testing.assert_array_equal(by_column[1], vals)
