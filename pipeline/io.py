@@ -19,16 +19,18 @@ import stat
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from . import __version__
 from .errors import TrialError
 from .fsguard import regular_size
+
+if TYPE_CHECKING:  # pandas is imported where a function needs it (the batch parent does not)
+    import pandas as pd
 
 __all__ = [
     "MAX_TABLE_BYTES",
@@ -132,6 +134,7 @@ def string_column(labels: list[str | None], codes: np.ndarray, *, nullable: bool
     (pd.NA for missing): the Parquet schema and pandas metadata are those of building the
     column from Python strings, at a few ns per row instead of ~100.
     """
+    import pandas as pd
     import pyarrow.compute as pc
 
     codes = np.asarray(codes)
@@ -237,6 +240,8 @@ def read_verified(path: str | Path, sha256: str, columns: list[str] | None = Non
 def read_table(path: str | Path, columns: list[str] | None = None) -> pd.DataFrame:
     """Read a table dfpipe wrote (only ``columns``, default all); a missing or unreadable
     file names itself."""
+    import pandas as pd
+
     path = Path(path)
     try:
         return pd.read_parquet(path, columns=columns)

@@ -17,14 +17,16 @@ import shutil
 import urllib.parse
 from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from ..errors import TrialError
 from ..io import atomic_write, file_sha256, write_json
+
+if TYPE_CHECKING:  # imported by load(): the batch parent only writes Arrow tables
+    import pandas as pd
 
 __all__ = ["STATE", "TABLES", "TRIALS", "load", "partition_path", "write_partitions"]
 
