@@ -49,6 +49,7 @@ __all__ = [
     "harmonic_smooth",
     "max_harmonics",
     "n_params",
+    "release_solvers",
 ]
 
 _DEG = 3
@@ -199,6 +200,13 @@ def _row_solvers(A: np.ndarray, E: np.ndarray) -> np.ndarray:
 #: windows' (half a window of rows each, two per series) are kept apart, four of them.
 _SOLVERS: dict[str, dict[tuple, tuple]] = {"mid": {}, "end": {}}
 _SOLVERS_MAX = {"mid": 2, "end": 4}
+
+
+def release_solvers() -> None:
+    """Drop the cached row solvers (tens of MB for a long trial): a run's body stage calls
+    this when its smoothing is done, so the next stage does not carry them."""
+    for cache in _SOLVERS.values():
+        cache.clear()
 
 
 def _cached_solvers(key: tuple, build) -> tuple:

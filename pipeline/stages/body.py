@@ -45,7 +45,14 @@ from ..body import (
 )
 from ..config import TrialConfig
 from ..errors import TrialError
-from ..harmonic import HARMONICS, WINDOWS_WINGBEATS, Choice, choose, choose_many
+from ..harmonic import (
+    HARMONICS,
+    WINDOWS_WINGBEATS,
+    Choice,
+    choose,
+    choose_many,
+    release_solvers,
+)
 from ..runner import Context, Stage, StageResult, Table
 from ..smoothing import lowess, window_samples
 from ..wingbeat import BAND_HZ, WingbeatEstimate, estimate_wingbeat
@@ -436,6 +443,7 @@ def compute(ctx: Context) -> StageResult:
     }
     if m.com_yframe is not None:
         settled["com_in_yframe"] = m.com_yframe.tolist()
+    release_solvers()
     return StageResult(
         {"body.parquet": Table(df, _units(cfg.units))}, summary=summary, params=settled
     )
