@@ -155,11 +155,15 @@ def compute_wings(
         )
     )
     # Every per-wing result in the order of ``wings`` (the order of the tables' rows).
-    of = {w: d for d in done.values() for w in d[0]}
-    hinges = {w: of[w][0][w] for w in wings}
-    frames = {w: of[w][2][w] for w in wings}
-    angles = {w: of[w][3][w] for w in wings}
-    planes = {pair: d[1] for pair, d in done.items()}
+    hinges_of, frames_of, angles_of = {}, {}, {}
+    for pair_hinges, _, pair_frames, pair_angles in done.values():
+        hinges_of |= pair_hinges
+        frames_of |= pair_frames
+        angles_of |= pair_angles
+    hinges = {w: hinges_of[w] for w in wings}
+    frames = {w: frames_of[w] for w in wings}
+    angles = {w: angles_of[w] for w in wings}
+    planes = {pair: plane for pair, (_, plane, _, _) in done.items()}
     warnings = [note for w in wings if (note := _hinge_note(w, hinges[w]))]
     warnings += [
         f"{p} stroke plane: no fit ({pl.reason}) → NaN" for p, pl in planes.items() if not pl
