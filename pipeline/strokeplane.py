@@ -190,8 +190,14 @@ def _solve(U: np.ndarray, p0: np.ndarray) -> np.ndarray:
         J = k[:, None] * D
         # ∇²(½Σr²) = JᵀJ + Σ r ∇²r, ∇²r = k U·∂²w + k³ s (U·∂w)(U·∂w)ᵀ
         H = J.T @ J + W2 @ (U.T @ (r * k)) + D.T @ (D * (r * k**3 * s)[:, None])
-        step = np.linalg.solve(H, J.T @ r)
-        if not np.isfinite(step).all():
+        try:
+            lowest = np.linalg.eigvalsh(H)[0]
+            step = np.linalg.solve(H, J.T @ r)
+        except np.linalg.LinAlgError:
+            break
+        # Only a polish of trf's converged fit: at a minimum (H positive definite) and a
+        # step of rounding size; anything else (a degenerate set of frames) keeps trf's.
+        if not (lowest > 0 and np.isfinite(step).all() and np.abs(step).max() < 1e-6):
             break
         p = p - step
     return p

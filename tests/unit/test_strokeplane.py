@@ -184,3 +184,12 @@ def test_fit_end_point_is_the_minimum_to_rounding():
         fit = fit_stroke_plane(R * (1 + 1e-14 * rng.normal(size=R.shape)))
         moved = np.abs(np.subtract((fit.gamma, fit.beta, fit.eta), (ref.gamma, ref.beta, ref.eta)))
         assert moved.max() < 1e-12
+
+
+def test_degenerate_frames_keep_the_least_squares_fit():
+    # One pitching axis repeated (no flapping): the plane through it is not unique, the
+    # Hessian is singular; the fit still ends with a plane that holds the axis.
+    R = np.repeat(_first_frames(D(-8.0), D(52.0), D(4.0), *_flap(n=3))[:1], 50, axis=0)
+    fit = fit_stroke_plane(R)
+    assert fit
+    assert fit.rms_deviation < 1e-6
