@@ -195,9 +195,10 @@ def _solve(U: np.ndarray, p0: np.ndarray) -> np.ndarray:
             step = np.linalg.solve(H, J.T @ r)
         except np.linalg.LinAlgError:
             break
-        # Only a polish of trf's converged fit: at a minimum (H positive definite) and a
-        # step of rounding size; anything else (a degenerate set of frames) keeps trf's.
-        if not (lowest > 0 and np.isfinite(step).all() and np.abs(step).max() < 1e-6):
+        # Only a polish of trf's fit: at a minimum (H positive definite) and a small step
+        # (trf at 1e-10 leaves ~1e-6 rad along the flat direction); anything else (a
+        # degenerate set of frames) keeps trf's.
+        if not (lowest > 0 and np.isfinite(step).all() and np.abs(step).max() < _NEWTON_MAX):
             break
         p = p - step
     return p
@@ -205,6 +206,7 @@ def _solve(U: np.ndarray, p0: np.ndarray) -> np.ndarray:
 
 #: Newton steps after trf (from 1e-10 each step squares the error: two reach rounding).
 _NEWTON_STEPS = 2
+_NEWTON_MAX = 1e-3  # rad: the largest step taken as a polish
 
 
 def fit_stroke_plane(R_BW1: np.ndarray, *, min_samples: int = 10) -> StrokePlaneFit:
