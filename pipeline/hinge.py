@@ -216,11 +216,9 @@ def fit_hinge(
         x0 = basis.T @ c0
         fixed = c0 - basis @ x0
 
-        whole = np.array_equal(basis, np.eye(3))
-
         def reduced(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             r, J = fun_jac(fixed + basis @ x)
-            return r, J if whole else J @ basis
+            return r, J @ basis
 
         sol = fit_compressed(reduced, x0, method="lm", xtol=1e-12, ftol=1e-12, gtol=1e-12)
         return fixed + basis @ sol.x

@@ -17,7 +17,7 @@ import os
 import signal
 import stat
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -42,6 +42,7 @@ __all__ = [
     "read_verified",
     "string_column",
     "write_json",
+    "write_parts",
     "write_table",
 ]
 
@@ -185,6 +186,17 @@ def write_table(
             use_dictionary=[f.name for f in schema if not pa.types.is_floating(f.type)],
         )
         sink.close()
+    return digest.hexdigest()
+
+
+def write_parts(path: str | Path, parts: Iterable[bytes]) -> str:
+    """Write the parts one after another (an iterator's are produced as they are written)
+    → the sha256 of the bytes written, hashed on the way."""
+    digest = hashlib.sha256()
+    with atomic_write(path) as tmp, open(tmp, "wb") as fh:
+        out = _Hashed(fh, digest)
+        for part in parts:
+            out.write(part)
     return digest.hexdigest()
 
 

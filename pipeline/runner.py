@@ -42,10 +42,10 @@ from .formats.cache import parse_once
 from .fsguard import regular_size
 from .io import (
     MAX_TABLE_BYTES,
-    atomic_write,
     file_sha256,
     read_table,
     read_verified,
+    write_parts,
     write_table,
 )
 from .outdir import FolderLock, Staging, output_folder, recover
@@ -105,11 +105,12 @@ class Context:
         its memory goes when the stage drops it).
         """
         key = (name, None if columns is None else tuple(columns))
-        if not keep and key not in self._cache:
-            return self._read(name, key)
-        if key not in self._cache:
-            self._cache[key] = self._read(name, key)
-        return self._cache[key]
+        if key in self._cache:
+            return self._cache[key]
+        table = self._read(name, key)
+        if keep:
+            self._cache[key] = table
+        return table
 
     def _read(self, name: str, key: tuple[str, tuple[str, ...] | None]) -> pd.DataFrame:
         cols = None if key[1] is None else list(key[1])
@@ -336,12 +337,7 @@ def _run_stage(
             if isinstance(text, bytes)
             else text
         )
-        digest = hashlib.sha256()
-        with atomic_write(staging.path(name)) as tmp, open(tmp, "wb") as fh:
-            for part in parts:
-                fh.write(part)
-                digest.update(part)
-        hashes[name] = digest.hexdigest()
+        hashes[name] = write_parts(staging.path(name), parts)
         del text, parts
     for name, table in result.tables.items():
         df = table.df

@@ -163,6 +163,19 @@ def _w_derivatives(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return W, W2
 
 
+def _deviations(U: np.ndarray, p: np.ndarray):
+    """θw of each sample and what its derivatives need, at p = (γ, β, η).
+
+    U : (N, 6) the samples' (x₁, y₁) rows. Returns θw (N,), s = sin θw = U · w (N,),
+    k = 1 / cos θw (N,), D = ∂s/∂p (N, 3) and ∂²w/∂p² (3, 3, 6).
+    """
+    W, W2 = _w_derivatives(p)
+    P = U @ W  # (N, 4): U · w and its derivatives
+    s = np.clip(P[:, 0], -1.0, 1.0)
+    k = 1.0 / np.sqrt(np.maximum(1.0 - s**2, 1e-300))
+    return np.arcsin(s), s, k, P[:, 1:], W2
+
+
 def _solve(U: np.ndarray, p0: np.ndarray) -> np.ndarray:
     """(γ, β, η) minimising Σ asin(U · w)², w = (cos η n, sin η n), from p0.
 
@@ -175,18 +188,12 @@ def _solve(U: np.ndarray, p0: np.ndarray) -> np.ndarray:
     """
 
     def fun_jac(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        P = U @ _w_derivatives(p)[0]  # (N, 4): U · w and its derivatives
-        s = np.clip(P[:, 0], -1.0, 1.0)
-        k = 1.0 / np.sqrt(np.maximum(1.0 - s**2, 1e-300))
-        return np.arcsin(s), k[:, None] * P[:, 1:]
+        r, _, k, D, _ = _deviations(U, p)
+        return r, k[:, None] * D
 
     p = fit_compressed(fun_jac, p0, method="trf", xtol=1e-10, ftol=1e-10, gtol=1e-10).x
     for _ in range(_NEWTON_STEPS):
-        W, W2 = _w_derivatives(p)
-        P = U @ W
-        s = np.clip(P[:, 0], -1.0, 1.0)
-        k = 1.0 / np.sqrt(np.maximum(1.0 - s**2, 1e-300))
-        r, D = np.arcsin(s), P[:, 1:]  # residuals; ∂s/∂p
+        r, s, k, D, W2 = _deviations(U, p)
         J = k[:, None] * D
         # ∇²(½Σr²) = JᵀJ + Σ r ∇²r, ∇²r = k U·∂²w + k³ s (U·∂w)(U·∂w)ᵀ
         H = J.T @ J + W2 @ (U.T @ (r * k)) + D.T @ (D * (r * k**3 * s)[:, None])
@@ -232,6 +239,5 @@ def fit_stroke_plane(R_BW1: np.ndarray, *, min_samples: int = 10) -> StrokePlane
     U = np.concatenate([R[ok, :, 0], R[ok, :, 1]], axis=1)  # (N, 6)
     p0 = _initial_guess(U[:, :3], U[:, 3:])
     g, b, e = canonical(*_solve(U, np.array(p0)))
-    s = np.clip(U @ _w_derivatives(np.array([g, b, e]))[0][:, 0], -1.0, 1.0)
-    rms = float(np.sqrt(np.mean(np.arcsin(s) ** 2)))
+    rms = float(np.sqrt(np.mean(_deviations(U, np.array([g, b, e]))[0] ** 2)))
     return StrokePlaneFit(g, b, e, rms, n, p0)

@@ -171,16 +171,18 @@ def compute_wings(
     return WingsResult(hinges, planes, frames, angles), warnings
 
 
-def _lab_points(pts: pd.DataFrame, frames: np.ndarray, points: list[int]) -> np.ndarray:
-    """points3d rows → (F, max point + 1, 3) lab positions at ``frames`` indexed by point
-    number, NaN where absent (every wing's markers from one pass over the rows)."""
-    fr = pts["frame"].to_numpy()
-    pt = pts["point"].to_numpy()
-    fi = np.searchsorted(frames, fr)
-    inside = (pt >= 0) & (fi < len(frames)) & (frames[np.minimum(fi, len(frames) - 1)] == fr)
-    out = np.full((len(frames), max(int(pt.max(initial=0)), *points, 0) + 1, 3), np.nan)
-    for a, axis in enumerate("xyz"):
-        out[fi[inside], pt[inside], a] = pts[axis].to_numpy()[inside]
+def _lab_points(
+    pts_frames: np.ndarray, xyz: np.ndarray, frames: np.ndarray, points: list[int]
+) -> np.ndarray:
+    """points3d as ``body.points_array`` gives it (frames (F'), xyz (F', P, 3), point p at
+    p − 1) → (F, max point, 3) lab positions at ``frames``, NaN where absent."""
+    if np.array_equal(pts_frames, frames) and xyz.shape[1] >= max(points, default=0):
+        return xyz  # the body's frames are the points' (as the stages write them)
+    out = np.full((len(frames), max(xyz.shape[1], *points, 0), 3), np.nan)
+    i = np.searchsorted(pts_frames, frames)
+    inside = i < len(pts_frames)
+    inside[inside] = pts_frames[i[inside]] == frames[inside]
+    out[inside, : xyz.shape[1]] = xyz[i[inside]]
     return out
 
 
@@ -270,17 +272,22 @@ def compute(ctx: Context) -> StageResult:
     time_s = body["time_s"].to_numpy()
     com = body[["com_x", "com_y", "com_z"]].to_numpy(dtype=float)
     R_LB = pose_from_quaternion(body[["qw", "qx", "qy", "qz"]].to_numpy(dtype=float))
-    pts = ctx.table("points3d.parquet", ("frame", "point", "x", "y", "z"), keep=False)
+    pts_frames, _, xyz = body_stage.points_array(
+        ctx.table("points3d.parquet", body_stage.POINT_COLUMNS, keep=False)
+    )
     if np.isfinite(R_LB).all(axis=(1, 2)).any() and not np.isfinite(com).any():
         ctx.warn(
             "no centre of mass (trial.toml has no [center_of_mass]): the body frame has no "
             "origin, so hinges and wing angles are NaN; give the hangs or com_in_yframe"
         )
 
-    lab = _lab_points(pts, frames, [p for w in cfg.wings.values() for p in _layout(w)[0]])
-    del pts
+    lab = _lab_points(
+        pts_frames, xyz, frames, [p for w in cfg.wings.values() for p in _layout(w)[0]]
+    )
+    del xyz
     markers = {
-        name: lab_to_body(lab[:, _layout(wing)[0]], com, R_LB) for name, wing in cfg.wings.items()
+        name: lab_to_body(lab[:, np.subtract(_layout(wing)[0], 1)], com, R_LB)
+        for name, wing in cfg.wings.items()
     }
     del lab
     res, notes = compute_wings(dict(cfg.wings), markers, hinge_symmetry=cfg.hinge_symmetry)

@@ -258,3 +258,18 @@ def test_top_eigenvectors_equal_eigh_on_lines_and_on_shapeless_scatters():
         assert np.abs(np.abs(np.einsum("fi,fi->f", v, vec[:, :, -1]))[sharp] - 1).max() < 1e-9
     zero = _top_eigenvectors(np.zeros((2, 3, 3)))
     assert np.isfinite(zero).all()
+
+
+def test_lab_points_align_the_points_frames_to_the_body_frames():
+    # points3d may lack frames the body has (and hold points the wings do not use)
+    from dfpipe.pipeline.stages.wings import _lab_points
+
+    rng = np.random.default_rng(2)
+    xyz = rng.normal(size=(4, 3, 3))
+    pts_frames = np.array([10, 11, 13, 14])
+    body_frames = np.array([9, 10, 11, 12, 13])
+    lab = _lab_points(pts_frames, xyz, body_frames, [1, 3, 5])
+    assert lab.shape == (5, 5, 3)
+    np.testing.assert_array_equal(lab[[1, 2, 4], :3], xyz[:3])
+    assert np.isnan(lab[[0, 3]]).all() and np.isnan(lab[:, 3:]).all()
+    assert _lab_points(pts_frames, xyz, pts_frames, [1, 3]) is xyz  # aligned: no copy
