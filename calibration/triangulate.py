@@ -115,12 +115,19 @@ def reprojection_distance(L: np.ndarray, X: np.ndarray, uv: np.ndarray) -> np.nd
 
 
 def _residual(d: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """DLTdv residual over the cameras with w > 0; NaN with < 2 of them or where a used
-    camera's distance is not finite (no point: nothing to measure, not a perfect fit)."""
-    n = w.sum(axis=-1)
-    ss = _sum_squares(d, w)  # NaN where a used distance is NaN
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where((n >= 2) & np.isfinite(ss), np.sqrt(ss / (2 * n - 3)), np.nan)
+    """DLTdv residual over the cameras with w > 0 of each row of d (N, C) → (N,); NaN with
+    < 2 of them or where a used camera's distance is not finite (no point: nothing to
+    measure, not a perfect fit). By blocks of rows, as ``_sum_squares``."""
+    out = np.empty(d.shape[0])
+    for a in range(0, d.shape[0], _BLOCK):
+        wb = w[a : a + _BLOCK]
+        n = wb.sum(axis=-1)
+        ss = _sum_squares(d[a : a + _BLOCK], wb)  # NaN where a used distance is NaN
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out[a : a + _BLOCK] = np.where(
+                (n >= 2) & np.isfinite(ss), np.sqrt(ss / (2 * n - 3)), np.nan
+            )
+    return out
 
 
 def _sum_squares(d: np.ndarray, w: np.ndarray, scale: np.ndarray | float = 1.0) -> np.ndarray:
@@ -388,7 +395,8 @@ def triangulate(
             raise ValueError(f"outlier_px must be > 0, {AUTO!r} or None; got {outlier_px!r}")
     lead = uv.shape[:-2]
     flat = uv.reshape(-1, C, 2)
-    w = np.isfinite(flat).all(axis=-1).astype(float)
+    # Weights in {0, 1}: float32 holds them exactly in half the memory of float64.
+    w = np.isfinite(flat).all(axis=-1).astype(np.float32)
     clean = _Cleaned(flat, w)
     X, d = _solve_all(L, clean, w)
     dropped = np.full(flat.shape[0], -1)

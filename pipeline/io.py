@@ -155,41 +155,67 @@ def write_table(
     stage: str,
     params: Mapping[str, Any] | None = None,
     extra: Mapping[str, Any] | None = None,
+    constants: Mapping[str, str] | None = None,
 ) -> str:
     """Write ``df`` as Parquet with units and parameters in the schema metadata → the
     sha256 of the bytes written (hashed as they are written, not re-read from disk, where
-    another process could have replaced the file in between)."""
-    table = pa.Table.from_pandas(df, preserve_index=False)
-    fields = [
-        f.with_metadata({"unit": units[f.name]}) if f.name in units else f for f in table.schema
-    ]
+    another process could have replaced the file in between).
+
+    constants : string columns of one value each, put first (the runner's ``trial``),
+        made for each row group rather than stored in ``df``.
+    The table is converted and written by row groups of ``ROW_GROUP_ROWS`` rows, so that
+    neither a copy of ``df`` nor an Arrow table of all of it is ever held (points3d at
+    100,000 frames is 3.9 million rows, 300 MB in pandas).
+    """
+    consts = dict(constants or {})
+    # The schema from a few rows: the first, and the first non-null of each object column
+    # (whose Arrow type is only known from a value; numeric columns have it from their dtype).
+    head = df
+    if len(df):
+        objects = [c for c in df.columns if df[c].dtype == object]
+        rows = {0} | {int(df[c].notna().to_numpy().argmax()) for c in objects}
+        head = df.iloc[sorted(rows)]
+    if consts:
+        head = head.assign(**{k: v for k, v in consts.items()})[[*consts, *df.columns]]
+    schema = pa.Schema.from_pandas(head, preserve_index=False)
+    fields = [f.with_metadata({"unit": units[f.name]}) if f.name in units else f for f in schema]
     meta = {
         "stage": stage,
         "dfpipe_version": __version__,
-        "units": {k: v for k, v in units.items() if k in df.columns},
+        "units": {k: v for k, v in units.items() if k in head.columns},
         "params": _jsonable(params or {}),
         **_jsonable(extra or {}),
     }
     schema = pa.schema(
-        fields, metadata={**(table.schema.metadata or {}), b"dfpipe": json.dumps(meta).encode()}
+        fields, metadata={**(schema.metadata or {}), b"dfpipe": json.dumps(meta).encode()}
     )
-    table = table.cast(schema)
+    step = ROW_GROUP_ROWS
+    const_arrays = {
+        k: pa.repeat(pa.scalar(v, pa.string()), min(step, len(df))) for k, v in consts.items()
+    }
     digest = hashlib.sha256()
     with atomic_write(path) as tmp, open(tmp, "wb") as fh:
         # Streamed into the file and hashed on the way (never the whole file in memory).
         sink = pa.PythonFile(_Hashed(fh, digest), mode="w")
         # Dictionary-encode names and counts only: floats rarely repeat, and trying a
         # dictionary on them first costs a fifth of the write for nothing.
-        pq.write_table(
-            table,
-            sink,
-            use_dictionary=[f.name for f in schema if not pa.types.is_floating(f.type)],
-        )
+        dictionary = [f.name for f in schema if not pa.types.is_floating(f.type)]
+        with pq.ParquetWriter(sink, schema, use_dictionary=dictionary) as writer:
+            for start in range(0, max(len(df), 1), step):
+                part = pa.Table.from_pandas(df.iloc[start : start + step], preserve_index=False)
+                n = part.num_rows
+                for i, (name, arr) in enumerate(const_arrays.items()):
+                    part = part.add_column(i, name, arr.slice(0, n))
+                writer.write_table(part.cast(schema), row_group_size=step)
         sink.close()
     return digest.hexdigest()
 
 
-def write_parts(path: str | Path, parts: Iterable[bytes]) -> str:
+ROW_GROUP_ROWS = 1 << 20
+"""Rows per Parquet row group (pyarrow's default), and per conversion of ``write_table``."""
+
+
+def write_parts(path: str | Path, parts: Iterable[bytes | memoryview]) -> str:
     """Write the parts one after another (an iterator's are produced as they are written)
     → the sha256 of the bytes written, hashed on the way."""
     digest = hashlib.sha256()

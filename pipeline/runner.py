@@ -77,7 +77,7 @@ class StageResult:
     params: dict[str, Any] = field(default_factory=dict)
     # str: written as UTF-8; bytes, or a list or iterator of parts: as they are (an
     # iterator's parts are written and dropped as they come, never all held at once)
-    texts: dict[str, str | bytes | Iterable[bytes]] = field(default_factory=dict)
+    texts: dict[str, str | bytes | Iterable[bytes | memoryview]] = field(default_factory=dict)
 
 
 @dataclass
@@ -110,6 +110,11 @@ class Context:
         table = self._read(name, key)
         if keep:
             self._cache[key] = table
+        else:
+            # A large table read once: the file's bytes and Arrow's buffers, freed by the
+            # conversion, go back to the system now, not when the stage ends (at 100k
+            # frames points3d is 300 MB of them, beside the stage's own arrays).
+            release_memory()
         return table
 
     def _read(self, name: str, key: tuple[str, tuple[str, ...] | None]) -> pd.DataFrame:
@@ -339,15 +344,15 @@ def _run_stage(
         )
         hashes[name] = write_parts(staging.path(name), parts)
         del text, parts
-    for name, table in result.tables.items():
+    for name in list(result.tables):
+        table = result.tables.pop(name)  # freed once written
         df = table.df
-        if "trial" not in df.columns:
-            df = df.assign(trial=config.name)
-            df = df[["trial", *table.df.columns]]
         hashes[name] = write_table(
             staging.path(name), df, units=table.units, stage=stage.name,
             params={**params, **result.params},
+            constants=None if "trial" in df.columns else {"trial": config.name},
         )  # fmt: skip
+        del table, df
     for name in stage.outputs:
         sources[name] = (staging.path(name), hashes[name])
     seconds = time.perf_counter() - t0

@@ -53,12 +53,13 @@ from ..harmonic import (
     choose_many,
     release_solvers,
 )
+from ..parallel import release_memory
 from ..runner import Context, Stage, StageResult, Table
 from ..smoothing import lowess, window_samples
 from ..wingbeat import BAND_HZ, WingbeatEstimate, estimate_wingbeat
 from .triangulation import lab_points, nan_runs
 
-__all__ = ["STAGE", "Measured", "measure", "points_array"]
+__all__ = ["STAGE", "Measured", "load_points", "measure", "points_array"]
 
 # The median of χ² with 3 degrees of freedom over 3: a 3-point rigid fit leaves 3K − 6 = 3
 # residual degrees of freedom, so rms² = σ² χ²₃ / 3 per frame (K = 3 points).
@@ -111,6 +112,15 @@ def _units(length: str) -> dict[str, str]:
 
 POINT_COLUMNS = ("frame", "time_s", "point", "x", "y", "z")
 """The columns of points3d.parquet that ``points_array`` needs."""
+
+
+def load_points(ctx: Context) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """points3d.parquet → ``points_array``'s frames, time_s and xyz, the table itself
+    dropped (and its memory, which Arrow's pool would keep, handed back) before returning:
+    at 100,000 frames it is 190 MB beside the 94 MB of xyz."""
+    out = points_array(ctx.table("points3d.parquet", POINT_COLUMNS, keep=False))
+    release_memory()
+    return out
 
 
 def points_array(df: pd.DataFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -196,7 +206,7 @@ def _com(ctx: Context, template: Template) -> tuple[np.ndarray | None, ComFit | 
 def measure(ctx: Context) -> Measured:
     """The raw pose of every flight frame (no smoothing), from the trial and points3d."""
     cfg = ctx.config
-    frames, time_s, pts = points_array(ctx.table("points3d.parquet", POINT_COLUMNS, keep=False))
+    frames, time_s, pts = load_points(ctx)
     yframe = pts[:, np.array(cfg.yframe) - 1]
     template = _template(ctx)
     com_yframe, com_fit = _com(ctx, template)

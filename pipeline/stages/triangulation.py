@@ -47,10 +47,12 @@ def long_table(cfg: TrialConfig, xyz: np.ndarray, file_names: tuple[str, ...]) -
             "time_s": k / cfg.fps,
             "point": np.tile(np.arange(1, P + 1), F).astype("int64"),
             "name": string_column(names, np.tile(np.arange(P), F)),
-            "x": xyz[..., 0].ravel(),
-            "y": xyz[..., 1].ravel(),
-            "z": xyz[..., 2].ravel(),
-        }
+            # Strided views of xyz (reshape, unlike ravel, does not copy them).
+            "x": xyz[..., 0].reshape(-1),
+            "y": xyz[..., 1].reshape(-1),
+            "z": xyz[..., 2].reshape(-1),
+        },
+        copy=False,  # the columns as they are, not consolidated into a copied 2D block
     )
 
 
@@ -79,7 +81,7 @@ def _gap_warnings(ctx: Context, seen: np.ndarray, names: list[str], limit: int =
         ctx.warn(f"… and {count - limit} more markers with gaps")
 
 
-def dltdv_texts(xyz: np.ndarray, residual_px: np.ndarray) -> dict[str, Iterator[bytes]]:
+def dltdv_texts(xyz: np.ndarray, residual_px: np.ndarray) -> dict[str, Iterator[memoryview]]:
     """DLTdv 8's xyzpts.csv and xyzres.csv of (F, P, 3) points and (F, P) residuals.
 
     Headers ``pt1_X,pt1_Y,pt1_Z,…`` and ``pt1_dltres,…`` in point order, one row per frame,
@@ -99,11 +101,12 @@ def dltdv_texts(xyz: np.ndarray, residual_px: np.ndarray) -> dict[str, Iterator[
     }
 
 
-def _csv_bytes(values: np.ndarray, names: list[str], block: int = 16_384) -> Iterator[bytes]:
+def _csv_bytes(values: np.ndarray, names: list[str], block: int = 4096) -> Iterator[memoryview]:
     """(R, K) floats → the parts of a CSV file with header ``names``, NaN as ``NaN``.
 
     Blocks of rows are formatted one per core at a time, in threads (pyarrow's writer
-    releases the GIL), and yielded in order.
+    releases the GIL), and yielded in order, as views of pyarrow's buffers (not copied into
+    bytes). A block of 4,096 rows × 117 columns is ~9 MB of text.
     """
     import pyarrow as pa
     import pyarrow.csv as pacsv
@@ -120,7 +123,7 @@ def _csv_bytes(values: np.ndarray, names: list[str], block: int = 16_384) -> Ite
             eol="\n",
         )
         pacsv.write_csv(table, out, opts)
-        return out.getvalue().to_pybytes()
+        return memoryview(out.getvalue())
 
     starts = range(0, max(len(values), 1), block)
     step = thread_budget()
@@ -163,38 +166,40 @@ def compute(ctx: Context) -> StageResult:
     names_in_file, n_frames, n_points = pts.names, pts.n_frames, pts.n_points
     del pts  # no later stage reads the tracks: their memory goes before the tables are built
     release(track_files(cfg))
-    df = long_table(cfg, tri.xyz, names_in_file)
-    df["residual_px"] = tri.residual_px.ravel()
-    df["n_cams"] = tri.n_cams.ravel().astype("int64")
-    dropped = tri.dropped.ravel()
+    # What the tables and texts need; the per-camera distances (94 MB at 100k frames) go.
+    xyz, residual_px, thresholds = tri.xyz, tri.residual_px, tri.thresholds_px
+    n_cams, dropped, n_dropped = tri.n_cams.reshape(-1), tri.dropped.reshape(-1), tri.n_dropped
+    del tri
+    df = long_table(cfg, xyz, names_in_file)
+    df["residual_px"] = residual_px.reshape(-1)
+    df["n_cams"] = n_cams.astype("int64", copy=False)
     # A string column even when no camera was dropped (all null), so that the schema of
     # points3d.parquet does not depend on the data.
     df["dropped_cam"] = string_column(list(cfg.cameras.names), dropped, nullable=True)
 
     named = cfg.marker_names()
     names = [named.get(p + 1, names_in_file[p]) for p in range(n_points)]
-    _gap_warnings(ctx, np.isfinite(tri.xyz).all(axis=-1), names)
+    ok3d = np.isfinite(xyz).all(axis=-1)
+    _gap_warnings(ctx, ok3d, names)
     per_cam = np.bincount(dropped[dropped >= 0], minlength=cfg.cameras.n)
-    if tri.n_dropped:
-        ctx.progress(f"{tri.n_dropped} outlier camera observations dropped")
-    valid = np.isfinite(tri.residual_px)
-    ok3d = np.isfinite(tri.xyz).all(axis=-1)
+    if n_dropped:
+        ctx.progress(f"{n_dropped} outlier camera observations dropped")
+    valid = np.isfinite(residual_px)
     summary = {
         "frames": n_frames,
         "points": n_points,
         "triangulated": int(np.count_nonzero(ok3d)),
         "not_triangulated": int(np.count_nonzero(~ok3d)),
-        "outlier_drops": tri.n_dropped,
+        "outlier_drops": n_dropped,
         "outlier_drops_per_camera": dict(zip(cfg.cameras.names, per_cam.tolist(), strict=True)),
-        "residual_px_median": float(np.median(tri.residual_px[valid])) if valid.any() else None,
+        "residual_px_median": float(np.median(residual_px[valid])) if valid.any() else None,
     }
-    if tri.thresholds_px is not None:
+    if thresholds is not None:
         summary["outlier_threshold_px"] = dict(
-            zip(cfg.cameras.names, np.round(tri.thresholds_px, 4).tolist(), strict=True)
+            zip(cfg.cameras.names, np.round(thresholds, 4).tolist(), strict=True)
         )
     units = {**UNITS_2D, **dict.fromkeys("xyz", cfg.units)}
-    texts = dltdv_texts(tri.xyz, tri.residual_px)
-    del tri  # the per-camera distances and counts (hundreds of MB at 100k frames) go now
+    texts = dltdv_texts(xyz, residual_px)
     return StageResult({"points3d.parquet": Table(df, units)}, summary=summary, texts=texts)
 
 

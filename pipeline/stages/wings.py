@@ -272,9 +272,7 @@ def compute(ctx: Context) -> StageResult:
     time_s = body["time_s"].to_numpy()
     com = body[["com_x", "com_y", "com_z"]].to_numpy(dtype=float)
     R_LB = pose_from_quaternion(body[["qw", "qx", "qy", "qz"]].to_numpy(dtype=float))
-    pts_frames, _, xyz = body_stage.points_array(
-        ctx.table("points3d.parquet", body_stage.POINT_COLUMNS, keep=False)
-    )
+    pts_frames, _, xyz = body_stage.load_points(ctx)
     if np.isfinite(R_LB).all(axis=(1, 2)).any() and not np.isfinite(com).any():
         ctx.warn(
             "no centre of mass (trial.toml has no [center_of_mass]): the body frame has no "
