@@ -34,9 +34,12 @@ __all__ = ["main"]
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
-    from .config import load_trial
-    from .runner import run_trial
-    from .stages import REGISTRY
+    from .startup import heavy_imports
+
+    with heavy_imports():
+        from .config import load_trial
+        from .runner import run_trial
+        from .stages import REGISTRY
 
     cfg = load_trial(args.trial)
     stages = [s.strip() for s in args.stages.split(",") if s.strip()] if args.stages else None

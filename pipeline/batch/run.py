@@ -100,9 +100,12 @@ def process_trial(trial: str, dataset: str, previous: dict[str, str]) -> dict[st
     """One trial, in a worker: run it, copy its tables → its trials.parquet row, plus
     ``_sources`` (table → source sha256) for the reuse state. Never raises for the trial's
     own trouble: the row then has status "failed" and the error."""
-    from ..config import load_trial
-    from ..runner import run_trial
-    from ..stages import REGISTRY
+    from ..startup import heavy_imports
+
+    with heavy_imports():
+        from ..config import load_trial
+        from ..runner import run_trial
+        from ..stages import REGISTRY
 
     t0 = time.perf_counter()
     row: dict[str, Any] = {"trial": Path(trial).name, "path": trial, "dfpipe_version": __version__}
