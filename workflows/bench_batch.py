@@ -22,11 +22,15 @@ from pathlib import Path
 
 from dfpipe.pipeline.synth import make_trial, write_trial
 
+# As a user's installed dfpipe runs: with its bytecode cached (see bench_run.py's _ENV); else
+# each spawned worker compiles dfpipe's modules again, which --jobs 2 pays three times.
+_ENV = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+
 
 def _batch(trials: Path, out: Path, jobs: int) -> float:
     t0 = time.perf_counter()
     cmd = [sys.executable, "-m", "dfpipe.pipeline.cli", "batch", str(trials), "--out", str(out)]
-    subprocess.run([*cmd, "--jobs", str(jobs)], check=True, capture_output=True)
+    subprocess.run([*cmd, "--jobs", str(jobs)], check=True, capture_output=True, env=_ENV)
     return time.perf_counter() - t0
 
 
