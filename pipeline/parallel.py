@@ -19,13 +19,14 @@ import threading
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
 from contextlib import contextmanager
-from typing import TypeVar
+from typing import Any, TypeVar
 
 __all__ = [
     "THREAD_VARS",
     "capped_threads",
     "default_jobs",
     "in_thread_map",
+    "one_malloc_arena",
     "process_pool",
     "release_memory",
     "thread_budget",
@@ -115,11 +116,35 @@ def thread_map(fn: Callable[[U], T], items: Sequence[U]) -> list[T]:
 
 
 @functools.cache
-def _malloc_trim() -> Callable[[int], int] | None:
+def _glibc() -> Any:
+    """glibc (its ``malloc_trim`` and ``mallopt``), or None elsewhere (macOS, Windows, musl)."""
     try:
-        return ctypes.CDLL("libc.so.6").malloc_trim
-    except (OSError, AttributeError):  # not glibc (macOS, Windows, musl)
+        libc = ctypes.CDLL("libc.so.6")
+        libc.malloc_trim, libc.mallopt  # noqa: B018 (both must exist)
+    except (OSError, AttributeError):
         return None
+    return libc
+
+
+def _malloc_trim() -> Callable[[int], int] | None:
+    libc = _glibc()
+    return None if libc is None else libc.malloc_trim
+
+
+_M_ARENA_MAX = -8  # mallopt's parameter number (malloc.h)
+
+
+def one_malloc_arena() -> bool:
+    """Keep glibc's malloc to one arena from now on → whether it could be set.
+
+    glibc gives each thread that allocates its own arena, and what a thread frees stays in
+    its arena: with the wing pairs (and other ``thread_map`` work) in two threads, a
+    100,000-frame run peaked at 1.00 GB instead of 0.78 GB, at the same speed (NumPy
+    allocates a few large blocks per operation, so one arena's lock costs nothing). Called
+    before a command's imports start any thread (``startup.heavy_imports``).
+    """
+    libc = _glibc()
+    return libc is not None and libc.mallopt(_M_ARENA_MAX, 1) == 1
 
 
 def release_memory() -> None:

@@ -23,11 +23,15 @@ _done = False
 def heavy_imports() -> Iterator[None]:
     """Within the block the collector is paused; after it, everything alive is frozen and
     the collector runs again. Once per process: later blocks (a worker's next trial) only
-    import what is already imported, and freezing their garbage would keep it forever."""
+    import what is already imported, and freezing their garbage would keep it forever.
+    First, glibc's malloc is kept to one arena (``parallel.one_malloc_arena``)."""
     global _done
     if _done:
         yield
         return
+    from .parallel import one_malloc_arena
+
+    one_malloc_arena()
     enabled = gc.isenabled()
     gc.disable()
     try:

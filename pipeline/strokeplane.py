@@ -24,6 +24,7 @@ Shapes: N samples (first wing frames stacked over frames, wings and stations). A
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -216,27 +217,36 @@ _NEWTON_STEPS = 2
 _NEWTON_MAX = 1e-3  # rad: the largest step taken as a polish
 
 
-def fit_stroke_plane(R_BW1: np.ndarray, *, min_samples: int = 10) -> StrokePlaneFit:
+def fit_stroke_plane(
+    R_BW1: np.ndarray | Sequence[np.ndarray], *, min_samples: int = 10
+) -> StrokePlaneFit:
     """γ, β, η minimising Σ θw² over the samples (thesis §4.1.6).
 
     Parameters
     ----------
     R_BW1 : (N, 3, 3) first wing frames (x = span, y toward the trailing edge) in body
-        coordinates, right wings already mirrored; rows with NaN are left out.
+        coordinates, right wings already mirrored; rows with NaN are left out. Or a
+        sequence of such arrays (a pair's wings and stations), fitted as their
+        concatenation without making it.
     min_samples : fewest finite samples for a fit (else a falsy result with the reason).
     """
-    R = np.asarray(R_BW1, dtype=float)
-    if R.ndim != 3 or R.shape[1:] != (3, 3):
-        raise ValueError(f"R_BW1 needs shape (N, 3, 3), got {R.shape}")
-    ok = np.isfinite(R).all(axis=(1, 2))
-    n = int(np.count_nonzero(ok))
+    parts = [R_BW1] if isinstance(R_BW1, np.ndarray) else list(R_BW1)
+    # (x₁, y₁) of each sample as one contiguous row: θw = asin(U · w(p)), w = (cos η n, sin η n)
+    rows = []
+    for part in parts:
+        R = np.asarray(part, dtype=float)
+        if R.ndim != 3 or R.shape[1:] != (3, 3):
+            raise ValueError(f"R_BW1 needs shape (N, 3, 3), got {R.shape}")
+        ok = np.isfinite(R).all(axis=(1, 2))
+        rows.append(np.concatenate([R[ok, :, 0], R[ok, :, 1]], axis=1))
+    U = np.concatenate(rows) if rows else np.zeros((0, 6))  # (N, 6)
+    del rows
+    n = len(U)
     nan = float("nan")
     if n < min_samples:
         return StrokePlaneFit(
             nan, nan, nan, nan, n, (nan, nan, nan), f"{n} samples, need ≥ {min_samples}"
         )
-    # (x₁, y₁) of each sample as one contiguous row: θw = asin(U · w(p)), w = (cos η n, sin η n)
-    U = np.concatenate([R[ok, :, 0], R[ok, :, 1]], axis=1)  # (N, 6)
     p0 = _initial_guess(U[:, :3], U[:, 3:])
     g, b, e = canonical(*_solve(U, np.array(p0)))
     rms = float(np.sqrt(np.mean(_deviations(U, np.array([g, b, e]))[0] ** 2)))

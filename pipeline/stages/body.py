@@ -22,6 +22,7 @@ the orientation is still reported, and com_* are NaN (with a warning).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
@@ -398,6 +399,8 @@ def compute(ctx: Context) -> StageResult:
     m = measure(ctx)
     n_missing = _pose_gap_warnings(ctx, m)
     hz, hz_source, est, hz_fallback = _wingbeat(ctx, m)
+    # Every tracks point was for the wingbeat estimate only (94 MB at 100k frames × 39).
+    m = dataclasses.replace(m, points=m.points[:, :0])
     kin, window, info, smoothing = _smooth(ctx, m, hz)
     df = _table(m, kin)
     # The smoothed pose is NaN also where a window holds too few measured poses (next to

@@ -117,7 +117,7 @@ def _pair(
             stations=stations or None,
             span=span if not stations else None,
         )
-    plane = fit_stroke_plane(np.concatenate([R for w in present for R in frames[w].values()]))
+    plane = fit_stroke_plane([R for w in present for R in frames[w].values()])
     angles = {
         w: {
             st: np.degrees(unwrap(wing_angles(R, plane.gamma, plane.beta, plane.eta)))

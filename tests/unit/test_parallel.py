@@ -1,4 +1,5 @@
-"""Threads and processes: thread_map's order and errors, and the caps a batch worker gets."""
+"""Threads and processes: thread_map's order and errors, the caps a batch worker gets, and
+glibc's arena limit."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import threading
 
 import pytest
 
+from dfpipe.pipeline import parallel
 from dfpipe.pipeline.parallel import (
     capped_threads,
     default_jobs,
@@ -44,3 +46,18 @@ def test_capped_threads_make_thread_map_run_in_the_calling_thread(monkeypatch):
 def test_release_memory_is_harmless():
     release_memory()
     release_memory()
+
+
+def test_one_malloc_arena_sets_glibcs_arena_limit(monkeypatch):
+    calls = []
+
+    class FakeLibc:
+        def mallopt(self, param, value):
+            calls.append((param, value))
+            return 1
+
+    monkeypatch.setattr(parallel, "_glibc", lambda: FakeLibc())
+    assert parallel.one_malloc_arena() is True
+    assert calls == [(-8, 1)]  # M_ARENA_MAX (malloc.h), one arena
+    monkeypatch.setattr(parallel, "_glibc", lambda: None)  # not glibc: nothing to set
+    assert parallel.one_malloc_arena() is False

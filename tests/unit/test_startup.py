@@ -11,7 +11,10 @@ def test_imports_frozen_once_and_collector_back_on():
     code = textwrap.dedent(
         """
         import gc
+        from dfpipe.pipeline import parallel
         from dfpipe.pipeline.startup import heavy_imports
+        arenas = []
+        parallel.one_malloc_arena = lambda: arenas.append(1)
         runs = []
         gc.callbacks.append(lambda phase, info: runs.append(phase))
         assert gc.get_freeze_count() == 0
@@ -25,6 +28,7 @@ def test_imports_frozen_once_and_collector_back_on():
         with heavy_imports():  # a second block (a worker's next trial): nothing frozen
             more = [[i] for i in range(10_000)]
         assert gc.isenabled() and gc.get_freeze_count() == frozen
+        assert arenas == [1]  # malloc kept to one arena, once, before the imports
         print("ok")
         """
     )

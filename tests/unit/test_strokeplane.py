@@ -131,6 +131,21 @@ def test_nan_rows_are_left_out_and_too_few_samples_fail():
     assert not few and "need" in few.reason and np.isnan(few.gamma)
 
 
+def test_a_list_of_sample_arrays_is_fitted_as_their_concatenation():
+    stroke, dev, pitch = _flap(dev_amp=D(5.0), seed=3)
+    W1 = _first_frames(D(12.0), D(46.0), D(-3.0), stroke, dev, pitch)
+    W1[::7] = np.nan
+    parts = [W1[:150], W1[150:151], W1[151:]]
+    a, b = fit_stroke_plane(parts), fit_stroke_plane(W1)
+    assert a.n_samples == b.n_samples
+    np.testing.assert_allclose(
+        [a.gamma, a.beta, a.eta, a.rms_deviation], [b.gamma, b.beta, b.eta, b.rms_deviation],
+        rtol=0, atol=1e-13,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match="shape"):
+        fit_stroke_plane([W1, W1[:, :2]])
+
+
 def test_initial_guess_alone():
     stroke, _, pitch = _flap()
     g, b, e = initial_guess(_first_frames(D(-8), D(52), D(4), stroke, 0.0, pitch), n_eta=180)
