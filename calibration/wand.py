@@ -672,13 +672,13 @@ class _Bundle:
         at x_k (``_whitening``): its LSMR steps then see a Jacobian near orthonormal instead
         of the ill-conditioned camera block (rotation, principal point and focal length
         nearly trade off for narrow lenses), and take 15–40 iterations instead of 100–200
-        (the standard synthetic trial's wand: 830 LSMR iterations in all, from 4,500). The
-        cost and its minimum are
-        those of x. Far from the minimum (the initial rig's focal lengths come from a coarse
-        grid) the Jacobian changes a lot, and the whitening with it: so short fits of
-        ``_WHITENED_NFEV`` evaluations, each whitened afresh where the last one stopped,
-        until one converges or ``max_nfev`` is spent. least_squares starts its trust region
-        at |z0|, so each fit starts at a z0 of the length the previous fit moved.
+        (the standard synthetic trials' wands: 730–830 LSMR iterations in all, from
+        5,500–5,900). The cost and its minimum are those of x. Far from the minimum (the
+        initial rig's focal lengths come from a coarse grid) the Jacobian changes a lot,
+        and the whitening with it: so short fits of ``_WHITENED_NFEV`` evaluations, each
+        whitened afresh where the last one stopped, until one converges or ``max_nfev`` is
+        spent. least_squares starts its trust region at |z0|, so each fit starts at a z0 of
+        the length the previous fit moved.
         """
         x, radius = self.x0, 1.0
         nfev, budget = 0, opts.max_nfev
