@@ -176,7 +176,7 @@ def write_table(
         rows = {0} | {int(df[c].notna().to_numpy().argmax()) for c in objects}
         head = df.iloc[sorted(rows)]
     if consts:
-        head = head.assign(**{k: v for k, v in consts.items()})[[*consts, *df.columns]]
+        head = head.assign(**consts)[[*consts, *df.columns]]
     schema = pa.Schema.from_pandas(head, preserve_index=False)
     fields = [f.with_metadata({"unit": units[f.name]}) if f.name in units else f for f in schema]
     meta = {

@@ -126,11 +126,6 @@ def _glibc() -> Any:
     return libc
 
 
-def _malloc_trim() -> Callable[[int], int] | None:
-    libc = _glibc()
-    return None if libc is None else libc.malloc_trim
-
-
 _M_ARENA_MAX = -8  # mallopt's parameter number (malloc.h)
 
 
@@ -159,6 +154,6 @@ def release_memory() -> None:
     arrow = sys.modules.get("pyarrow")
     if arrow is not None:  # Arrow's own pool (mimalloc) keeps freed pages too
         arrow.default_memory_pool().release_unused()
-    trim = _malloc_trim()
-    if trim is not None:
-        trim(0)
+    libc = _glibc()
+    if libc is not None:
+        libc.malloc_trim(0)

@@ -110,11 +110,6 @@ class Context:
         table = self._read(name, key)
         if keep:
             self._cache[key] = table
-        else:
-            # A large table read once: the file's bytes and Arrow's buffers, freed by the
-            # conversion, go back to the system now, not when the stage ends (at 100k
-            # frames points3d is 300 MB of them, beside the stage's own arrays).
-            release_memory()
         return table
 
     def _read(self, name: str, key: tuple[str, tuple[str, ...] | None]) -> pd.DataFrame:

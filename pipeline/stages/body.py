@@ -117,8 +117,9 @@ POINT_COLUMNS = ("frame", "time_s", "point", "x", "y", "z")
 
 def load_points(ctx: Context) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """points3d.parquet → ``points_array``'s frames, time_s and xyz, the table itself
-    dropped (and its memory, which Arrow's pool would keep, handed back) before returning:
-    at 100,000 frames it is 190 MB beside the 94 MB of xyz."""
+    dropped (read uncached, ``keep=False``) and its memory, which Arrow's pool and glibc's
+    heap would keep, handed back before returning: at 100,000 frames it is 190 MB beside
+    the 94 MB of xyz."""
     out = points_array(ctx.table("points3d.parquet", POINT_COLUMNS, keep=False))
     release_memory()
     return out
