@@ -113,9 +113,11 @@ class WandOptions:
     tol : ftol = xtol = gtol of each pass.
     lsmr_tol : atol = btol of the LSMR solves inside each trust-region step. The camera
         block is ill-conditioned (rotation, principal point and focal length nearly trade
-        off for narrow lenses); LSMR's default 1e-6 then yields poor steps and the fit
-        crawls for hundreds of iterations, 1e-10 converges in tens. The fit is whitened
-        (``_Bundle.solve``), so these solves take tens of LSMR iterations, not hundreds.
+        off for narrow lenses); unwhitened, LSMR's default 1e-6 yielded poor steps and the
+        fit crawled for hundreds of iterations. The fit is whitened (``_Bundle.solve``), so
+        the steps' systems are well conditioned: 1e-8 gives the same fits as 1e-10 (every
+        ``workflows/bench_wand.py`` figure to 5 digits, with and without distortion) in
+        11–16 % less time.
     """
 
     focal_px: float | Sequence[float] | None = None
@@ -133,7 +135,7 @@ class WandOptions:
     ransac_px: float = 3.0
     max_nfev: int = 200
     tol: float = 1e-10
-    lsmr_tol: float = 1e-10
+    lsmr_tol: float = 1e-8
 
     def __post_init__(self) -> None:
         if self.distortion not in ("none", "radial1", "radial2"):

@@ -12,14 +12,16 @@ from __future__ import annotations
 
 import ctypes
 import functools
-import multiprocessing
 import os
 import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import ProcessPoolExecutor, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
+
+if TYPE_CHECKING:
+    from concurrent.futures import ProcessPoolExecutor
 
 __all__ = [
     "THREAD_VARS",
@@ -77,7 +79,12 @@ def capped_threads() -> Iterator[None]:
 
 @contextmanager
 def process_pool(jobs: int) -> Iterator[ProcessPoolExecutor]:
-    """A pool of ``jobs`` spawned workers with capped thread pools."""
+    """A pool of ``jobs`` spawned workers with capped thread pools (a
+    ``concurrent.futures.ProcessPoolExecutor``; ``multiprocessing`` is imported here, as
+    only batch and benchmark runs need it)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
     with (
         capped_threads(),
         ProcessPoolExecutor(

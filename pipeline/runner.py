@@ -29,7 +29,6 @@ import time
 from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
@@ -177,13 +176,31 @@ def stage_key(
 
 
 def _versions() -> dict[str, str]:
+    """Versions of Python, dfpipe and the libraries it computes with.
+
+    From the modules themselves (a run has imported them all, and the statsmodels package
+    itself is light): ``importlib.metadata`` would cost ~0.1 s of a 2,000-frame run to
+    import and to scan the installed distributions. OpenCV's is the library's version (the
+    wheel adds a build number: opencv-python-headless 5.1.0.95 holds OpenCV 5.1.0)."""
+    import importlib
+
     out = {"python": platform.python_version(), "dfpipe": __version__}
-    for pkg in ("numpy", "scipy", "pandas", "pyarrow", "statsmodels", "opencv-python-headless"):
+    for key, module in _VERSIONED:
         try:
-            out[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:
-            out[pkg] = "not installed"
+            out[key] = str(importlib.import_module(module).__version__)
+        except (ImportError, AttributeError):
+            out[key] = "not installed"
     return out
+
+
+_VERSIONED = (
+    ("numpy", "numpy"),
+    ("scipy", "scipy"),
+    ("pandas", "pandas"),
+    ("pyarrow", "pyarrow"),
+    ("statsmodels", "statsmodels"),
+    ("opencv", "cv2"),
+)
 
 
 def _stderr(msg: str) -> None:

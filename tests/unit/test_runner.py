@@ -216,3 +216,17 @@ def test_a_stage_reads_only_the_columns_it_asks_for(tmp_path):
     stale = Context(cfg, path.parent, _quiet, sources={path.name: (path, "0" * 64)})
     with pytest.raises(TrialError, match="changed since the manifest recorded it"):
         stale.table(path.name, ("x",))
+
+
+def test_manifest_versions_are_the_installed_distributions():
+    """The manifest's versions (read from the modules) are what pip installed."""
+    from importlib import metadata
+
+    from dfpipe.pipeline.runner import _versions
+
+    v = _versions()
+    for pkg in ("numpy", "scipy", "pandas", "pyarrow", "statsmodels"):
+        assert v[pkg] == metadata.version(pkg)
+    # The OpenCV wheel's version is the library's plus a build number (5.1.0 → 5.1.0.95).
+    wheel = metadata.version("opencv-python-headless")
+    assert wheel.startswith(v["opencv"] + ".") or wheel == v["opencv"]
