@@ -112,8 +112,10 @@ def _csv_bytes(values: np.ndarray, names: list[str], block: int = 4096) -> Itera
     import pyarrow.csv as pacsv
 
     def text(start: int) -> bytes:
-        part = values[start : start + block]
-        table = pa.table([pa.array(v, from_pandas=True) for v in part.T], names=names)
+        # Columns contiguous first (numpy's copy releases the GIL): pyarrow converts a
+        # strided column element by element, holding it (a third of the formatting time).
+        cols = np.ascontiguousarray(values[start : start + block].T)
+        table = pa.table([pa.array(v, from_pandas=True) for v in cols], names=names)
         out = pa.BufferOutputStream()
         opts = pacsv.WriteOptions(
             include_header=start == 0,
