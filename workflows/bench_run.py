@@ -8,7 +8,8 @@ in a subprocess: its wall time (start-up included), CPU time and peak RSS (the c
 ``ru_maxrss``), and the stage seconds of its manifest. Then:
 
 - start-up: wall time of ``dfpipe --help`` and of ``python -c "import dfpipe.pipeline.cli"``
-  (and, for reference, of importing everything ``run`` needs);
+  (and, for reference, of importing everything ``run`` needs, and of importing only the
+  libraries it computes with: the floor under the latter);
 - reader: ``read_xypts`` against ``pandas.read_csv(path, dtype=float)`` on the largest
   trial's tracks file, each in its own subprocess (wall, CPU, peak RSS over the imports).
 
@@ -107,15 +108,25 @@ def bench_run(root: Path, frames: int, repeats: int) -> Path:
     return trial
 
 
+# The libraries a wand-calibrated trial's run computes with, and nothing of dfpipe: the
+# floor under the imports of run.
+_LIBRARIES = (
+    "import numpy, pandas, pyarrow.csv, pyarrow.parquet, cv2, scipy.fft, scipy.interpolate, "
+    "scipy.optimize, scipy.sparse, scipy.spatial.transform"
+)
+
+
 def bench_startup(repeats: int) -> None:
     for _ in range(max(repeats, 2)):
         load = _load()
         help_wall, _, _ = _timed([*_dfpipe(), "--help"])
         imp = _child("import dfpipe.pipeline.cli")
         full = _child("import dfpipe.pipeline.runner, dfpipe.pipeline.stages")
+        libs = _child(_LIBRARIES)
         print(
             f"start-up: dfpipe --help {help_wall:.2f} s wall; import dfpipe.pipeline.cli "
-            f"{imp[0]:.3f} s; imports of run (runner, stages) {full[0]:.2f} s ({load})"
+            f"{imp[0]:.3f} s; imports of run (runner, stages) {full[0]:.2f} s, of which the "
+            f"libraries alone (numpy, pandas, pyarrow, cv2, scipy) {libs[0]:.2f} s ({load})"
         )
 
 
