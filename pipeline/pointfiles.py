@@ -310,7 +310,18 @@ class _MoreRows(Exception):
 def _fill(batches, values: np.ndarray, r: int, grow: bool) -> tuple[np.ndarray, int, int]:
     """Record batches into values[r:] (grown by half when ``grow`` and full) → (values,
     rows end, nulls). More rows than values holds, without ``grow``: _MoreRows."""
+    import pyarrow as pa
+
     nulls = 0
+    counted: list = []  # batches whose nulls are not counted yet
+
+    def count() -> int:
+        # Per group of batches, in C++: one Python wrapper per column and batch costs
+        # ~0.3 µs × K columns × ~360 batches of a 100k-frame file, and holds the GIL.
+        total = sum(col.null_count for col in pa.Table.from_batches(counted).columns)
+        counted.clear()
+        return total
+
     for batch in batches:
         n = batch.num_rows
         if r + n > len(values):
@@ -321,13 +332,20 @@ def _fill(batches, values: np.ndarray, r: int, grow: bool) -> tuple[np.ndarray, 
             values = grown
         if _row_major_tensors():  # one C++ transpose per batch (nulls → NaN), not K copies
             values[r : r + n] = np.asarray(batch.to_tensor(null_to_nan=True, row_major=True))
-            nulls += sum(col.null_count for col in batch.columns)
+            counted.append(batch)
+            if len(counted) == _COUNT_BATCHES:
+                nulls += count()
         else:
             for j, col in enumerate(batch.columns):
                 values[r : r + n, j] = col.to_numpy(zero_copy_only=False)
                 nulls += col.null_count
         r += n
+    if counted:
+        nulls += count()
     return values, r, nulls
+
+
+_COUNT_BATCHES = 32  # record batches (~1 MB of text each) whose nulls are counted together
 
 
 @functools.cache

@@ -391,6 +391,25 @@ def test_fast_path_leaves_anything_else_to_the_careful_path(tmp_path, body):
     assert _fast_values(_write(tmp_path, XY2 + body)) is None
 
 
+def test_fast_path_counts_nulls_across_groups_of_batches(tmp_path, monkeypatch):
+    # The nulls of a file of several record batches are counted per group of batches; a
+    # NaN spelled otherwise in the last batch still sends the file to the careful path.
+    from dfpipe.pipeline import pointfiles
+
+    rows = [f"{i},{i + 0.5},NaN,{-i}e-2\n" for i in range(120_000)]  # ~3 MB: 3+ batches
+    clean = _write(tmp_path, XY2 + "".join(rows), "clean.csv")
+    rows[-5] = "1,Nan,3,4\n"  # pyarrow reads "Nan" as a NaN, not as a missing value
+    odd = _write(tmp_path, XY2 + "".join(rows), "odd.csv")
+    whole = pointfiles._fast_values(clean)
+    assert whole is not None and whole[1].shape == (120_000, 4)
+    assert np.isnan(whole[1][:, 2]).all() and whole[1][-1, 3] == -1199.99
+    for group in (1, 2, 3):
+        monkeypatch.setattr(pointfiles, "_COUNT_BATCHES", group)
+        fast = pointfiles._fast_values(clean)
+        np.testing.assert_array_equal(fast[1], whole[1])
+        assert pointfiles._fast_values(odd) is None
+
+
 def test_fast_path_scans_in_chunks(tmp_path, monkeypatch):
     # Chunk boundaries inside CRLF pairs and inside trailing white space change nothing.
     from dfpipe.pipeline import pointfiles
