@@ -685,17 +685,22 @@ class _Bundle:
         x, radius = self.x0, 1.0
         nfev, budget = 0, opts.max_nfev
         while True:
-            T, T_inv = _whitening(self.jacobian(x), self)
+            J0 = self.jacobian(x)
+            T, T_inv = _whitening(J0, self)
             z0 = np.zeros(self.size)
             z0[0] = radius
 
             def to_x(z, x=x, T=T, z0=z0):
                 return x + T @ (z - z0)
 
+            def jac(z, T=T, z0=z0, J0=J0):
+                # least_squares starts at z0, i.e. at x, whose Jacobian is already known
+                return (J0 if np.array_equal(z, z0) else self.jacobian(to_x(z))) @ T
+
             res = least_squares(
                 lambda z: self.residuals(to_x(z)),
                 z0,
-                jac=lambda z, T=T: self.jacobian(to_x(z)) @ T,
+                jac=jac,
                 method="trf",
                 loss=opts.loss,
                 f_scale=f_scale,
