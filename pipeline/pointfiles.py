@@ -345,7 +345,7 @@ def _fill(batches, values: np.ndarray, r: int, grow: bool) -> tuple[np.ndarray, 
     return values, r, nulls
 
 
-_COUNT_BATCHES = 32  # record batches (~1 MB of text each) whose nulls are counted together
+_COUNT_BATCHES = 8  # record batches (~1 MB of text each) whose nulls are counted together
 
 
 @functools.cache
