@@ -317,7 +317,7 @@ def _fill(batches, values: np.ndarray, r: int, grow: bool) -> tuple[np.ndarray, 
 
     def count() -> int:
         # Per group of batches, in C++: one Python wrapper per column and batch costs
-        # ~0.3 µs × K columns × ~360 batches of a 100k-frame file, and holds the GIL.
+        # ~3 µs: 0.1–0.3 s for the 117 columns × 363 batches of a 100k-frame file, GIL held.
         total = sum(col.null_count for col in pa.Table.from_batches(counted).columns)
         counted.clear()
         return total

@@ -179,9 +179,9 @@ def _versions() -> dict[str, str]:
     """Versions of Python, dfpipe and the libraries it computes with.
 
     From the modules themselves (a run has imported them all, and the statsmodels package
-    itself is light): ``importlib.metadata`` would cost ~0.1 s of a 2,000-frame run to
-    import and to scan the installed distributions. OpenCV's is the library's version (the
-    wheel adds a build number: opencv-python-headless 5.1.0.95 holds OpenCV 5.1.0)."""
+    itself is light), not from ``importlib.metadata``, which scans the installed
+    distributions (~20 ms of every run). OpenCV's is the library's version (the wheel adds
+    a build number: opencv-python-headless 5.1.0.95 holds OpenCV 5.1.0)."""
     import importlib
 
     out = {"python": platform.python_version(), "dfpipe": __version__}

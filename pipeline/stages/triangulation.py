@@ -113,7 +113,7 @@ def _csv_bytes(values: np.ndarray, names: list[str], block: int = 4096) -> Itera
 
     def text(start: int) -> bytes:
         # Columns contiguous first (numpy's copy releases the GIL): pyarrow converts a
-        # strided column element by element, holding it (a third of the formatting time).
+        # strided column element by element, holding it (a fifth of the formatting time).
         cols = np.ascontiguousarray(values[start : start + block].T)
         table = pa.table([pa.array(v, from_pandas=True) for v in cols], names=names)
         out = pa.BufferOutputStream()
