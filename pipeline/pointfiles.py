@@ -313,7 +313,7 @@ def _fill(batches, values: np.ndarray, r: int, grow: bool) -> tuple[np.ndarray, 
     import pyarrow as pa
 
     nulls = 0
-    counted: list = []  # batches whose nulls are not counted yet
+    counted: list[pa.RecordBatch] = []  # batches whose nulls are not counted yet
 
     def count() -> int:
         # Per group of batches, in C++: one Python wrapper per column and batch costs

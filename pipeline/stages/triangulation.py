@@ -111,7 +111,7 @@ def _csv_bytes(values: np.ndarray, names: list[str], block: int = 4096) -> Itera
     import pyarrow as pa
     import pyarrow.csv as pacsv
 
-    def text(start: int) -> bytes:
+    def text(start: int) -> memoryview:
         # Columns contiguous first (numpy's copy releases the GIL): pyarrow converts a
         # strided column element by element, holding it (a fifth of the formatting time).
         cols = np.ascontiguousarray(values[start : start + block].T)
